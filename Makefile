@@ -1,0 +1,31 @@
+# Set-up is part of every target: a fresh machine needs nothing but `make demo` or `make test`.
+VENV    := .venv
+PYTHON  := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed-stamp
+DATASETS ?= $(abspath ../shared/datasets)
+
+export MINARI_DATASETS_PATH ?= $(DATASETS)
+# One torch thread: faster and steadier than two on the shared 2-core machine (see README).
+export OMP_NUM_THREADS ?= 1
+
+.PHONY: setup demo test bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PYTHON) || python3 -m venv $(VENV)
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check -e ".[train,dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/dmgdp toy --out runs/toy
+
+test: $(STAMP)
+	$(VENV)/bin/pytest tests
+
+bench: $(STAMP)
+	$(VENV)/bin/dmgdp bench train-step --algo dmgdp --obs-dim 17 --act-dim 6 --batch 256
+	$(VENV)/bin/dmgdp bench train-step --algo dql --obs-dim 17 --act-dim 6 --batch 256
+
+clean:
+	rm -rf $(VENV) runs build install log
