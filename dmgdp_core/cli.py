@@ -1,0 +1,116 @@
+"""`dmgdp`: train, eval, toy, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .config import ALGORITHMS
+
+
+def _train(args: argparse.Namespace) -> int:
+    from .config import TrainConfig, parse_overrides
+    from .train import Trainer
+
+    overrides = parse_overrides(args.set)
+    overrides.update({k: v for k, v in (("steps", args.steps), ("seed", args.seed), ("device", args.device),
+                                        ("eval_every", args.eval_every), ("eval_episodes", args.eval_episodes))
+                      if v is not None})
+    config = TrainConfig.for_task(args.dataset, args.algo, **overrides)
+    result = Trainer(config, args.out, resume=args.resume).run()
+    print(json.dumps({"out": args.out, **result}))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate_checkpoint
+
+    result = evaluate_checkpoint(args.checkpoint, args.episodes, args.candidates, args.seed, args.env).summary()
+    score = result.get("normalized_score_mean")
+    print(f"return {result['return_mean']:.1f} +- {result['return_std']:.1f} over {args.episodes} episodes"
+          + (f", normalised score {score:.1f} +- {result['normalized_score_std']:.1f}" if score is not None else ""))
+    print(json.dumps(result))
+    return 0
+
+
+def _toy(args: argparse.Namespace) -> int:
+    from .toy import run_toy
+
+    summary = run_toy(args.out, steps=args.steps, seed=args.seed)
+    print(f"{'policy':<12} {'high-reward':>12} {'mean reward':>12} {'off-support':>12}")
+    for name, f in summary["figures"].items():
+        print(f"{name:<12} {f['high_reward_fraction']:>12.3f} {f['mean_reward']:>12.3f} {f['off_support_fraction']:>12.3f}")
+    print(f"wrote {args.out}/figure1.png and {args.out}/figure1.json")
+    print(json.dumps(summary["figures"]))
+    return 0
+
+
+def _bench_train_step(args: argparse.Namespace) -> int:
+    from .bench import bench_train_step, print_bench
+
+    print_bench(bench_train_step(args.algo, args.obs_dim, args.act_dim, args.batch, args.steps,
+                                 device=args.device, threads=args.threads))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dmgdp", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train offline on a Minari dataset")
+    p.add_argument("--dataset", required=True, help="Minari id (in MINARI_DATASETS_PATH) or dataset folder")
+    p.add_argument("--algo", default="dmgdp", choices=sorted(ALGORITHMS))
+    p.add_argument("--steps", type=int, help="gradient steps (default: the config's)")
+    p.add_argument("--out", required=True, help="run folder (checkpoint.pt, metrics.csv, tb/, PNG)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device", help="cpu, cuda, cuda:1 ...")
+    p.add_argument("--eval-every", type=int, help="steps between evaluations (0: none)")
+    p.add_argument("--eval-episodes", type=int)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any TrainConfig field, e.g. --set lam=2.0 (repeatable)")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("eval", help="evaluate a checkpoint in its Gymnasium environment")
+    p.add_argument("checkpoint")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--candidates", type=int, default=50, help="K sampled actions, softmax over min-Q; 1: one sample")
+    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--env", help="override the environment id stored in the checkpoint")
+    p.set_defaults(func=_eval)
+
+    p = sub.add_parser("toy", help="the paper's Figure 1 task: train dmgdp, dql, td3bc-gan; PNG + JSON")
+    p.add_argument("--out", default="runs/toy")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_toy)
+
+    bench = sub.add_parser("bench", help="benchmarks (last line: one JSON object)")
+    bsub = bench.add_subparsers(dest="bench", required=True)
+    p = bsub.add_parser("train-step", help="gradient steps per second on synthetic data")
+    p.add_argument("--algo", default="dmgdp", choices=sorted(ALGORITHMS))
+    p.add_argument("--obs-dim", type=int, default=17)
+    p.add_argument("--act-dim", type=int, default=6)
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=1)
+    p.set_defaults(func=_bench_train_step)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .checkpoint import CheckpointError
+    from .data import DatasetError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (DatasetError, CheckpointError, FileExistsError, ValueError) as exc:
+        print(f"dmgdp {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

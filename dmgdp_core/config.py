@@ -1,0 +1,202 @@
+"""Typed training configuration, per-task presets and the algorithm variants.
+
+The resolved `TrainConfig` is serialised into every checkpoint (and later every exported
+model), so a file always says how it was made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    """Which terms of Eq. 17 a variant keeps. All variants share one update code path."""
+
+    policy: str  # "diffusion" (conditional DDPM), "vae" (Gaussian via a VAE), "mlp" (noise-fed generator)
+    use_q: bool  # alpha * Q(s, pi(s)) in the actor objective
+    use_discriminator: bool  # WGAN-GP discriminator (Eq. 18) and the score S_D (Eq. 15)
+    use_confidence: bool  # per-sample confidence D(s, pi(s)) / D(s, a) on the BC loss (Eq. 14)
+    description: str
+
+
+ALGORITHMS: dict[str, AlgoSpec] = {
+    "dmgdp": AlgoSpec("diffusion", True, True, True, "DMGDP, the paper's method (Eq. 16-18)"),
+    "dql": AlgoSpec("diffusion", True, False, False, "Diffusion-QL: no discriminator terms"),
+    "dmgdp-noconf": AlgoSpec("diffusion", True, True, False, "DMGDP without the confidence ratio (Table 3)"),
+    "gaussian": AlgoSpec("vae", True, True, True, "DMGDP with a VAE (Gaussian) policy (Table 2)"),
+    "td3bc-gan": AlgoSpec("mlp", True, True, True, "DMGDP with an MLP generator (Figure 1)"),
+    "bc": AlgoSpec("diffusion", False, False, False, "diffusion behaviour cloning (Eq. 3 only)"),
+}
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a training run. Defaults follow Diffusion-QL (REFERENCE.md s. 2)."""
+
+    # --- run ---
+    dataset: str = "d4rlgen/halfcheetah/medium-v0"  # Minari id (MINARI_DATASETS_PATH) or a dataset folder
+    algo: str = "dmgdp"  # one of ALGORITHMS
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 1  # torch intra-op threads; 1 measured faster and steadier than 2 on this CPU
+    steps: int = 1_000_000  # gradient steps
+    batch_size: int = 256
+
+    # --- networks and the noise schedule ---
+    hidden_dim: int = 256  # width of the 3-layer Mish MLPs (denoiser, critics)
+    n_timesteps: int = 5  # N, reverse diffusion steps
+    beta_min: float = 0.1  # VP schedule
+    beta_max: float = 10.0
+    disc_hidden: tuple[int, int] = (400, 300)  # discriminator widths
+
+    # --- optimisation ---
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    disc_lr: float = 3e-5  # the authors' public code; a fast discriminator saturates D
+    lr_decay: bool = True  # cosine decay of actor and critic lr over `steps` (Diffusion-QL)
+    grad_clip: float = 9.0  # max gradient norm of actor and critics; 0 disables
+    discount: float = 0.99
+    tau: float = 0.005  # soft target update of the critics (rho = 1 - tau in Alg. 1)
+    ema_decay: float = 0.995  # target (EMA) actor
+    ema_start: int = 1000  # before this step the target actor copies the actor
+    ema_every: int = 5
+    policy_delay: int = 2  # d: actor updated every d steps (Alg. 1)
+    max_q_backup: bool = False  # antmaze: target from the max over `backup_samples` actions
+    backup_samples: int = 10
+    reward_scale: float = 1.0  # r <- (r + reward_shift) * reward_scale (antmaze: shift -0.5, scale 4)
+    reward_shift: float = 0.0
+
+    # --- DMGDP terms ---
+    lam: float = 1.0  # lambda (Diffusion-QL's eta): weight of the BC / diffusion loss in Eq. 17
+    gp_weight: float = 10.0  # mu, WGAN-GP gradient penalty (Eq. 18)
+    score_weight: float = 1.0  # weight of S_D in Eq. 17 (1 in the paper)
+    score_c: float = 1.01  # c in S_D = -log(c - D) (Eq. 15); c > 1 keeps it finite for D -> 1
+    d_min: float = 1e-3  # D(s, a) floor in the confidence ratio's denominator
+    confidence_max: float = 10.0  # cap of the per-sample confidence ratio (Eq. 14)
+
+    # --- evaluation, logging, checkpoints ---
+    eval_every: int = 50_000  # 0 disables periodic evaluation
+    eval_episodes: int = 10
+    eval_candidates: int = 50  # K actions sampled, one picked by softmax over min-Q (Diffusion-QL)
+    log_every: int = 1_000
+    checkpoint_every: int = 10_000
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGORITHMS:
+            raise ValueError(f"unknown algo {self.algo!r}; choose one of {sorted(ALGORITHMS)}")
+        positive = ("steps", "batch_size", "hidden_dim", "n_timesteps", "policy_delay",
+                    "ema_every", "backup_samples", "eval_candidates", "log_every",
+                    "checkpoint_every", "threads")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {self.__dict__[name]!r}")
+        if not 0.0 <= self.discount <= 1.0:
+            raise ValueError(f"discount must be in [0, 1], got {self.discount=}")
+        if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"need 0 < tau <= 1 and 0 <= ema_decay < 1, got {self.tau=}, {self.ema_decay=}")
+        if self.score_c <= 1.0:
+            raise ValueError(f"score_c must be > 1 so that -log(c - D) stays finite for D in (0, 1), got {self.score_c=}")
+        if not 0.0 < self.d_min < 1.0 or self.confidence_max <= 0:
+            raise ValueError(f"need 0 < d_min < 1 and confidence_max > 0, got {self.d_min=}, {self.confidence_max=}")
+        self.disc_hidden = tuple(int(w) for w in self.disc_hidden)
+
+    @property
+    def spec(self) -> AlgoSpec:
+        return ALGORITHMS[self.algo]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown config keys {unknown}")
+        return cls(**values)
+
+    @classmethod
+    def for_task(cls, dataset: str, algo: str = "dmgdp", **overrides: Any) -> "TrainConfig":
+        """Defaults, then the task's preset (REFERENCE.md s. 2 table), then explicit overrides."""
+        values: dict[str, Any] = {"dataset": dataset, "algo": algo}
+        values.update(task_preset(dataset))
+        values.update(overrides)
+        return cls.from_dict(values)
+
+
+# Per-task hyperparameters of the base method (Diffusion-QL); lambda plays the role of its eta.
+TASK_PRESETS: dict[tuple[str, str], dict[str, Any]] = {
+    ("halfcheetah", "medium"): dict(lam=1.0, grad_clip=9.0),
+    ("halfcheetah", "medium-replay"): dict(lam=1.0, grad_clip=2.0),
+    ("halfcheetah", "medium-expert"): dict(lam=1.0, grad_clip=7.0),
+    ("hopper", "medium"): dict(lam=1.0, grad_clip=9.0),
+    ("hopper", "medium-replay"): dict(lam=1.0, grad_clip=4.0),
+    ("hopper", "medium-expert"): dict(lam=1.0, grad_clip=5.0),
+    ("walker2d", "medium"): dict(lam=1.0, grad_clip=1.0),
+    ("walker2d", "medium-replay"): dict(lam=1.0, grad_clip=4.0),
+    ("walker2d", "medium-expert"): dict(lam=1.0, grad_clip=5.0),
+}
+_ANTMAZE = dict(reward_scale=4.0, reward_shift=-0.5, lr_decay=False)
+TASK_PRESETS.update({
+    ("antmaze", "umaze"): dict(_ANTMAZE, lam=0.5, grad_clip=2.0, max_q_backup=False),
+    ("antmaze", "umaze-diverse"): dict(_ANTMAZE, lam=2.0, grad_clip=3.0, max_q_backup=True),
+    ("antmaze", "medium-play"): dict(_ANTMAZE, lam=2.0, grad_clip=2.0, max_q_backup=True, actor_lr=1e-3, critic_lr=1e-3),
+    ("antmaze", "medium-diverse"): dict(_ANTMAZE, lam=3.0, grad_clip=1.0, max_q_backup=True),
+    ("antmaze", "large-play"): dict(_ANTMAZE, lam=4.5, grad_clip=10.0, max_q_backup=True),
+    ("antmaze", "large-diverse"): dict(_ANTMAZE, lam=3.5, grad_clip=7.0, max_q_backup=True),
+})
+
+_ENVS = ("halfcheetah", "hopper", "walker2d", "antmaze")
+_LEVELS = sorted({level for _, level in TASK_PRESETS}, key=len, reverse=True)
+
+
+def parse_task(dataset: str) -> tuple[str, str] | None:
+    """('halfcheetah', 'medium-replay') from ids like d4rlgen/halfcheetah/medium-replay-v0 or
+    halfcheetah-medium-replay-v2; None when the id names no known task."""
+    name = dataset.lower().replace("_", "-")
+    env = next((e for e in _ENVS if e in name), None)
+    if env is None:
+        return None
+    rest = name.split(env, 1)[1]
+    rest = re.sub(r"-v\d+$", "", rest.strip("/-")).replace("/", "-")
+    level = next((lv for lv in _LEVELS if rest == lv or rest.startswith(lv + "-")), None)
+    return (env, level) if level else None
+
+
+def task_preset(dataset: str) -> dict[str, Any]:
+    task = parse_task(dataset)
+    return dict(TASK_PRESETS.get(task, {})) if task else {}
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """`key=value` strings from the command line, typed by the TrainConfig field they name."""
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"bad override {pair!r}: expected key=value with key in {sorted(fields)}")
+        default = getattr(TrainConfig, key, None)
+        out[key] = _parse_value(raw, default, key)
+    return out
+
+
+def _parse_value(raw: str, default: Any, key: str) -> Any:
+    try:
+        if isinstance(default, bool):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(raw)
+            return raw.lower() in ("true", "1")
+        if isinstance(default, int):
+            return int(float(raw)) if re.fullmatch(r"[\d.e+]+", raw) else int(raw)
+        if isinstance(default, float):
+            return float(raw)
+        if isinstance(default, tuple):
+            return tuple(int(v) for v in raw.split(","))
+    except ValueError:
+        raise ValueError(f"bad value for {key}: {raw!r} (expected {type(default).__name__})") from None
+    return raw

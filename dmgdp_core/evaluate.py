@@ -1,0 +1,111 @@
+"""Evaluation in the dataset's Gymnasium environment and the D4RL-normalised score."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .data import Normalizer
+
+# D4RL random / expert returns (REFERENCE.md s. 3), used when a dataset's metadata has none.
+D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
+    "halfcheetah": (-280.178953, 12135.0),
+    "hopper": (-20.272305, 3234.3),
+    "walker2d": (1.629008, 4592.3),
+    "ant": (-325.6, 3879.7),
+    "antmaze": (0.0, 1.0),
+}
+
+
+def reference_scores(env_id: str | None, ref_min: float | None = None,
+                     ref_max: float | None = None) -> tuple[float, float] | None:
+    """Minari metadata ref scores when present, else the D4RL table entry for the env, else None."""
+    if ref_min is not None and ref_max is not None:
+        return float(ref_min), float(ref_max)
+    name = (env_id or "").lower().replace("_", "")
+    for key in sorted(D4RL_REF_SCORES, key=len, reverse=True):  # 'antmaze' before 'ant'
+        if key in name:
+            return D4RL_REF_SCORES[key]
+    return None
+
+
+def normalized_score(episode_return: float, ref: tuple[float, float] | None) -> float | None:
+    """100 * (R - random) / (expert - random)."""
+    if ref is None:
+        return None
+    low, high = ref
+    return 100.0 * (episode_return - low) / (high - low)
+
+
+@dataclass
+class EvalResult:
+    returns: list[float]
+    lengths: list[int]
+    normalized: list[float] | None
+
+    def summary(self) -> dict:
+        out = {"return_mean": float(np.mean(self.returns)), "return_std": float(np.std(self.returns)),
+               "returns": self.returns, "lengths": self.lengths}
+        if self.normalized is not None:
+            out["normalized_score_mean"] = float(np.mean(self.normalized))
+            out["normalized_score_std"] = float(np.std(self.normalized))
+        return out
+
+
+class TorchPolicy:
+    """Maps raw environment observations to environment actions with an agent (normalisation in,
+    action bounds out)."""
+
+    def __init__(self, agent, normalizer: Normalizer, action_low, action_high, candidates: int = 50,
+                 device: str = "cpu"):
+        self.agent, self.normalizer, self.candidates, self.device = agent, normalizer, candidates, device
+        low, high = np.asarray(action_low, np.float64), np.asarray(action_high, np.float64)
+        self.center, self.half = (high + low) / 2, (high - low) / 2
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(self.normalizer.normalize(np.asarray(obs)[None]), device=self.device)
+        a = self.agent.act(x, self.candidates)[0].cpu().numpy().astype(np.float64)
+        return self.center + self.half * a
+
+
+def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
+                 ref: tuple[float, float] | None = None) -> EvalResult:
+    """Roll out `episodes` episodes, seeds seed, seed + 1, ..., in a fresh Gymnasium env."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    returns, lengths = [], []
+    try:
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            total, steps, done = 0.0, 0, False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(policy(obs))
+                total += float(reward)
+                steps += 1
+                done = terminated or truncated
+            returns.append(total)
+            lengths.append(steps)
+    finally:
+        env.close()
+    normalized = [normalized_score(r, ref) for r in returns] if ref else None
+    return EvalResult(returns, lengths, normalized)
+
+
+def evaluate_checkpoint(path: str, episodes: int = 10, candidates: int = 50, seed: int = 100,
+                        env_id: str | None = None) -> EvalResult:
+    from .checkpoint import CheckpointError, agent_from_checkpoint
+
+    agent, payload = agent_from_checkpoint(path)
+    agent.eval()
+    info = payload["dataset"]
+    env_id = env_id or info.get("env_id")
+    if not env_id:
+        raise CheckpointError(f"checkpoint {path} names no environment; pass --env")
+    torch.manual_seed(seed)
+    policy = TorchPolicy(agent, Normalizer.from_dict(payload["normalizer"]), info["action_low"],
+                         info["action_high"], candidates)
+    ref = reference_scores(env_id, info.get("ref_min_score"), info.get("ref_max_score"))
+    return run_episodes(policy, env_id, episodes, seed, ref)

@@ -1,0 +1,57 @@
+"""The VP noise schedule of Diffusion-QL and the coefficients of the reverse chain (Eq. 10)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def vp_betas(n_timesteps: int, beta_min: float = 0.1, beta_max: float = 10.0) -> torch.Tensor:
+    """beta_i for i = 1..N: alpha_i = exp(-b_min/N - 0.5 (b_max - b_min)(2i - 1)/N^2)."""
+    i = torch.arange(1, n_timesteps + 1, dtype=torch.float64)
+    n = float(n_timesteps)
+    alphas = torch.exp(-beta_min / n - 0.5 * (beta_max - beta_min) * (2 * i - 1) / n**2)
+    return 1.0 - alphas
+
+
+class VPSchedule(nn.Module):
+    """Buffers indexed by step i - 1 (i = 1..N), computed once in float64, stored in float32.
+
+    Forward process:  a^i = sqrt(abar_i) a^0 + sqrt(1 - abar_i) eps                 (Eq. 3)
+    Reverse step:     a^{i-1} = a^i / sqrt(alpha_i)
+                                - beta_i / sqrt(alpha_i (1 - abar_i)) eps_theta(a^i, s, i)
+                                + sigma_i z                                          (Eq. 10)
+    with sigma_i = sqrt(beta_i) for i > 1 and sigma_1 = 0: like DDPM (Ho et al., Alg. 2) and
+    Diffusion-QL, the last step adds no noise, otherwise the returned action would carry
+    sqrt(beta_1) ~ 0.44 of fresh noise with the VP schedule at N = 5.
+    """
+
+    def __init__(self, n_timesteps: int = 5, beta_min: float = 0.1, beta_max: float = 10.0):
+        super().__init__()
+        betas = vp_betas(n_timesteps, beta_min, beta_max)
+        alphas = 1.0 - betas
+        alphas_cumprod = torch.cumprod(alphas, dim=0)
+        sigmas = betas.sqrt()
+        sigmas[0] = 0.0
+        self.n_timesteps = n_timesteps
+        buffers = {
+            "betas": betas,
+            "alphas_cumprod": alphas_cumprod,
+            "sqrt_alphas_cumprod": alphas_cumprod.sqrt(),
+            "sqrt_one_minus_alphas_cumprod": (1.0 - alphas_cumprod).sqrt(),
+            "reverse_x_coef": 1.0 / alphas.sqrt(),
+            "reverse_eps_coef": betas / (alphas * (1.0 - alphas_cumprod)).sqrt(),
+            "reverse_sigma": sigmas,
+        }
+        for name, value in buffers.items():
+            self.register_buffer(name, value.float(), persistent=False)
+
+    def q_sample(self, a0: torch.Tensor, i: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        """Forward noising a^i from a^0. a0, eps: [B, A]; i: [B] long in 1..N."""
+        idx = i - 1
+        return self.sqrt_alphas_cumprod[idx, None] * a0 + self.sqrt_one_minus_alphas_cumprod[idx, None] * eps
+
+    def reverse_step(self, a_i: torch.Tensor, eps_pred: torch.Tensor, i: int, z: torch.Tensor) -> torch.Tensor:
+        """One step of Eq. 10 from a^i to a^{i-1}; i is a Python int in 1..N."""
+        k = i - 1
+        return self.reverse_x_coef[k] * a_i - self.reverse_eps_coef[k] * eps_pred + self.reverse_sigma[k] * z

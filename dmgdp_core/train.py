@@ -1,0 +1,170 @@
+"""The offline training loop: progress, CSV and TensorBoard metrics, evaluation, checkpoints, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .agent import Agent
+from .checkpoint import CheckpointError, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
+from .config import TrainConfig
+from .data import DatasetInfo, Normalizer, ReplayBuffer, Transitions, load_dataset
+from .evaluate import TorchPolicy, reference_scores, run_episodes
+
+CHECKPOINT_NAME = "checkpoint.pt"
+# Fields that may differ between a run and its resumption (they do not change the maths done so far).
+RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "device", "threads"}
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+class Trainer:
+    """Trains one agent on one dataset into `out_dir` (checkpoint.pt, metrics.csv, eval.csv, tb/, PNG)."""
+
+    def __init__(self, config: TrainConfig, out_dir: str | Path, resume: bool = False,
+                 data: tuple[Transitions, DatasetInfo] | None = None, progress: bool = True):
+        self.config, self.out_dir, self.progress = config, Path(out_dir), progress
+        self.ckpt_path = self.out_dir / CHECKPOINT_NAME
+        if self.ckpt_path.exists() and not resume:
+            raise FileExistsError(f"{self.ckpt_path} exists: pass --resume to continue it, or choose another --out")
+        torch.set_num_threads(config.threads)
+        seed_everything(config.seed)
+        self.transitions, self.info = data if data is not None else load_dataset(config.dataset)
+        self.normalizer = Normalizer.fit(self.transitions.observations)
+        self.buffer = ReplayBuffer(self.transitions, self.normalizer, config.device,
+                                   config.reward_scale, config.reward_shift)
+        self.agent = Agent(config, self.info.obs_dim, self.info.act_dim).to(config.device)
+        self.sampler = torch.Generator(device=config.device).manual_seed(config.seed)
+        self.start_step = 0
+        if resume and self.ckpt_path.exists():
+            self._resume()
+
+    # ------------------------------------------------------------------ resume
+    def _resume(self) -> None:
+        payload = load_checkpoint(self.ckpt_path)
+        saved = TrainConfig.from_dict(payload["config"]).to_dict()
+        now = self.config.to_dict()
+        changed = sorted(k for k in now if k not in RESUMABLE_FIELDS and saved[k] != now[k])
+        if changed:
+            raise CheckpointError(f"{self.ckpt_path} was made with other settings: "
+                                  + ", ".join(f"{k}={saved[k]!r} (now {now[k]!r})" for k in changed))
+        if payload["dataset"]["sha256"] != self.info.sha256:
+            raise CheckpointError(f"{self.ckpt_path} was trained on another copy of {self.info.dataset_id}: "
+                                  f"sha256 {payload['dataset']['sha256'][:12]} != {self.info.sha256[:12]}")
+        self.agent.load_training_state(payload["agent"])
+        restore_rng_state(payload["rng"], self.sampler)
+        self.start_step = int(payload["step"])
+        self._truncate_csv(self.out_dir / "metrics.csv", self.start_step)
+        self._truncate_csv(self.out_dir / "eval.csv", self.start_step)
+
+    @staticmethod
+    def _truncate_csv(path: Path, last_step: int) -> None:
+        """Drop rows logged after the checkpoint: the resumed run logs them again."""
+        if not path.exists():
+            return
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+        kept = rows[:1] + [r for r in rows[1:] if r and int(r[0]) <= last_step]
+        with open(path, "w", newline="") as f:
+            csv.writer(f).writerows(kept)
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> dict:
+        cfg = self.config
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.start_step or None)
+        sums: dict[str, torch.Tensor] = {}
+        counts: dict[str, int] = {}
+        bar = tqdm(total=cfg.steps, initial=self.start_step, disable=not self.progress, unit="step",
+                   dynamic_ncols=True, desc=f"{cfg.algo} {self.info.dataset_id}")
+        last_eval: dict | None = None
+        window_start, window_step = time.perf_counter(), self.start_step
+        try:
+            for step in range(self.start_step + 1, cfg.steps + 1):
+                metrics = self.agent.update(self.buffer.sample(cfg.batch_size, self.sampler))
+                for k, v in metrics.items():
+                    sums[k] = sums[k] + v if k in sums else v.clone()
+                    counts[k] = counts.get(k, 0) + 1
+                bar.update(1)
+                if step % cfg.log_every == 0 or step == cfg.steps:
+                    now = time.perf_counter()
+                    row = {k: float(sums[k]) / counts[k] for k in sorted(sums)}
+                    row["charts/steps_per_s"] = (step - window_step) / max(now - window_start, 1e-9)
+                    window_start, window_step = now, step
+                    sums, counts = {}, {}
+                    self._log_row("metrics.csv", step, row, writer)
+                    bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in row.items()
+                                     if k in ("losses/critic_loss", "losses/bc_loss", "losses/disc_loss")})
+                if cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.steps):
+                    last_eval = self.evaluate(step, writer)
+                if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                    self.save(step)
+        finally:
+            bar.close()
+            writer.close()
+        self.plot()
+        return {"step": self.agent.step, "eval": last_eval}
+
+    # ------------------------------------------------------------------ pieces
+    def evaluate(self, step: int, writer) -> dict | None:
+        if not self.info.env_id:
+            return None
+        cfg = self.config
+        # Evaluation draws its own random numbers: fork so the training stream (and resume) is unchanged.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed + step)
+            self.agent.eval()
+            policy = TorchPolicy(self.agent, self.normalizer, self.info.action_low, self.info.action_high,
+                                 cfg.eval_candidates, cfg.device)
+            ref = reference_scores(self.info.env_id, self.info.ref_min_score, self.info.ref_max_score)
+            result = run_episodes(policy, self.info.env_id, cfg.eval_episodes, seed=10_000 + step, ref=ref)
+            self.agent.train()
+        summary = result.summary()
+        row = {"eval/return_mean": summary["return_mean"], "eval/return_std": summary["return_std"]}
+        if "normalized_score_mean" in summary:
+            row["eval/normalized_score"] = summary["normalized_score_mean"]
+        self._log_row("eval.csv", step, row, writer)
+        tqdm.write(f"step {step}: eval return {summary['return_mean']:.1f} +- {summary['return_std']:.1f}"
+                   + (f", normalised score {row['eval/normalized_score']:.1f}" if "eval/normalized_score" in row else ""))
+        return summary
+
+    def _log_row(self, name: str, step: int, row: dict[str, float], writer) -> None:
+        path = self.out_dir / name
+        if path.exists():
+            with open(path, newline="") as f:
+                header = next(csv.reader(f), None)
+        else:
+            header = None
+        with open(path, "a", newline="") as f:
+            out = csv.DictWriter(f, fieldnames=header or ["step", *row], restval="", extrasaction="ignore")
+            if header is None:
+                out.writeheader()
+            out.writerow({"step": step, **{k: f"{v:.6g}" for k, v in row.items()}})
+        for k, v in row.items():
+            writer.add_scalar(k, v, step)
+
+    def save(self, step: int) -> None:
+        save_checkpoint(self.ckpt_path, {
+            "config": self.config.to_dict(), "agent": self.agent.training_state(), "step": step,
+            "normalizer": self.normalizer.to_dict(), "dataset": self.info.to_dict(),
+            "rng": rng_state(self.sampler),
+        })
+
+    def plot(self) -> None:
+        from .plots import plot_learning_curves
+
+        plot_learning_curves(self.out_dir)
