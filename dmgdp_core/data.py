@@ -42,6 +42,7 @@ class Transitions:
 class DatasetInfo:
     dataset_id: str
     env_id: str | None
+    max_episode_steps: int | None  # the time limit the data was recorded with
     obs_dim: int
     act_dim: int
     action_low: list[float]
@@ -168,6 +169,7 @@ def load_dataset(id_or_path: str) -> tuple[Transitions, DatasetInfo]:
     meta = _metadata(dataset)
     info = DatasetInfo(
         dataset_id=spec.dataset_id, env_id=env_id,
+        max_episode_steps=spec.env_spec.max_episode_steps if spec.env_spec is not None else None,
         obs_dim=transitions.observations.shape[1], act_dim=transitions.actions.shape[1],
         action_low=low.tolist(), action_high=high.tolist(),
         ref_min_score=meta.get("ref_min_score"), ref_max_score=meta.get("ref_max_score"),

@@ -71,11 +71,11 @@ class TorchPolicy:
 
 
 def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
-                 ref: tuple[float, float] | None = None) -> EvalResult:
+                 ref: tuple[float, float] | None = None, max_episode_steps: int | None = None) -> EvalResult:
     """Roll out `episodes` episodes, seeds seed, seed + 1, ..., in a fresh Gymnasium env."""
     import gymnasium as gym
 
-    env = gym.make(env_id)
+    env = gym.make(env_id, max_episode_steps=max_episode_steps)
     returns, lengths = [], []
     try:
         for k in range(episodes):
@@ -108,4 +108,4 @@ def evaluate_checkpoint(path: str, episodes: int = 10, candidates: int = 50, see
     policy = TorchPolicy(agent, Normalizer.from_dict(payload["normalizer"]), info["action_low"],
                          info["action_high"], candidates)
     ref = reference_scores(env_id, info.get("ref_min_score"), info.get("ref_max_score"))
-    return run_episodes(policy, env_id, episodes, seed, ref)
+    return run_episodes(policy, env_id, episodes, seed, ref, info.get("max_episode_steps"))

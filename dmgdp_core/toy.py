@@ -75,7 +75,7 @@ def toy_dataset(n_edge: int = 9000, n_center: int = 1000, episode_len: int = 10,
                                 np.zeros(steps, bool), np.eye(1, steps, steps - 1, dtype=bool)[0]))
     low, high = -np.ones(2), np.ones(2)
     transitions = transitions_from_episodes(episodes, low, high)
-    info = DatasetInfo(dataset_id="toy/figure1", env_id=None, obs_dim=1, act_dim=2, action_low=low.tolist(),
+    info = DatasetInfo(dataset_id="toy/figure1", env_id=None, max_episode_steps=None, obs_dim=1, act_dim=2, action_low=low.tolist(),
                        action_high=high.tolist(), ref_min_score=None, ref_max_score=None, episodes=len(episodes),
                        transitions=len(transitions),
                        sha256=hashlib.sha256(actions.tobytes() + rewards.tobytes()).hexdigest())

@@ -131,7 +131,8 @@ class Trainer:
             policy = TorchPolicy(self.agent, self.normalizer, self.info.action_low, self.info.action_high,
                                  cfg.eval_candidates, cfg.device)
             ref = reference_scores(self.info.env_id, self.info.ref_min_score, self.info.ref_max_score)
-            result = run_episodes(policy, self.info.env_id, cfg.eval_episodes, seed=10_000 + step, ref=ref)
+            result = run_episodes(policy, self.info.env_id, cfg.eval_episodes, seed=10_000 + step, ref=ref,
+                                  max_episode_steps=self.info.max_episode_steps)
             self.agent.train()
         summary = result.summary()
         row = {"eval/return_mean": summary["return_mean"], "eval/return_std": summary["return_std"]}

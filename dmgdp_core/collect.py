@@ -1,0 +1,69 @@
+"""Record a Minari dataset from a policy in a Gymnasium environment (random actions by default)."""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from typing import Callable
+
+import numpy as np
+
+from .evaluate import reference_scores
+
+
+@contextmanager
+def _datasets_root(root: str | os.PathLike | None):
+    """Minari resolves dataset paths from MINARI_DATASETS_PATH at call time."""
+    if root is None:
+        yield
+        return
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH")
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def record_dataset(env_id: str, dataset_id: str, steps: int, policy: Callable[[np.ndarray], np.ndarray] | None = None,
+                   seed: int = 0, root: str | os.PathLike | None = None, max_episode_steps: int | None = None,
+                   description: str = "recorded by dmgdp"):
+    """Whole episodes until at least `steps` transitions; terminations and truncations kept apart.
+    Reference scores (D4RL random / expert) go into the metadata when the env is a known task."""
+    import gymnasium as gym
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    env = gym.make(env_id, max_episode_steps=max_episode_steps)
+    env.action_space.seed(seed)
+    act = policy or (lambda _obs: env.action_space.sample())
+    buffers, total = [], 0
+    while total < steps:
+        obs, _ = env.reset(seed=seed + len(buffers))
+        observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+        done = False
+        while not done:
+            action = np.asarray(act(obs), dtype=np.float32)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            observations.append(obs)
+            actions.append(action)
+            rewards.append(float(reward))
+            terms.append(bool(terminated))
+            truncs.append(bool(truncated))
+            done = terminated or truncated
+        buffers.append(EpisodeBuffer(id=len(buffers), observations=np.asarray(observations), actions=np.asarray(actions),
+                                     rewards=np.asarray(rewards), terminations=np.asarray(terms),
+                                     truncations=np.asarray(truncs)))
+        total += len(actions)
+    ref = reference_scores(env_id)
+    with _datasets_root(root):
+        dataset = minari.create_dataset_from_buffers(
+            dataset_id, buffers, env=env, eval_env=env, algorithm_name="random" if policy is None else "policy",
+            ref_min_score=ref[0] if ref else None, ref_max_score=ref[1] if ref else None,
+            description=description, author="dmgdp", author_email="dmgdp@localhost",
+            code_permalink="https://localhost/dmgdp")
+    env.close()
+    return dataset

@@ -1,0 +1,44 @@
+"""Shared fixtures: small real Minari datasets recorded in a temporary folder, and a CLI runner."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATASETS = ROOT.parent / "shared" / "datasets"
+DMGDP = [sys.executable, "-m", "dmgdp_core.cli"]
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def datasets_root(tmp_path_factory) -> Path:
+    """A MINARI_DATASETS_PATH holding test/hopper/random-v0: random Hopper-v5 episodes (time limit 50),
+    with both terminations and truncations."""
+    from dmgdp_core.collect import record_dataset
+
+    root = tmp_path_factory.mktemp("minari")
+    record_dataset("Hopper-v5", "test/hopper/random-v0", 2000, seed=0, root=root, max_episode_steps=50)
+    return root
+
+
+@pytest.fixture
+def minari_env(datasets_root, monkeypatch) -> Path:
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(datasets_root))
+    return datasets_root
+
+
+def run_cli(*args: str, env_root: Path | None = None, check: bool = True, timeout: float = 600):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    if env_root is not None:
+        env["MINARI_DATASETS_PATH"] = str(env_root)
+    proc = subprocess.run([*DMGDP, *args], capture_output=True, text=True, env=env, cwd=ROOT, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"dmgdp {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
+    return proc

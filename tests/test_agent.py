@@ -1,0 +1,111 @@
+"""One update of every variant, the confidence weight in the update, acting, and state round trips."""
+
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from dmgdp_core.agent import Agent
+from dmgdp_core.bench import synthetic_transitions
+from dmgdp_core.config import ALGORITHMS, TrainConfig, parse_overrides, parse_task, task_preset
+from dmgdp_core.data import Normalizer, ReplayBuffer
+
+
+def small_config(algo: str, **kw) -> TrainConfig:
+    return TrainConfig(algo=algo, hidden_dim=32, disc_hidden=(32, 32), batch_size=64, steps=100, **kw)
+
+
+@pytest.fixture
+def buffer():
+    t = synthetic_transitions(5, 2, size=2000, episode_len=50)
+    return ReplayBuffer(t, Normalizer.fit(t.observations))
+
+
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_every_variant_updates_with_finite_losses(algo, buffer):
+    torch.manual_seed(0)
+    agent = Agent(small_config(algo), 5, 2)
+    gen = torch.Generator().manual_seed(0)
+    before = [p.clone() for p in agent.actor.parameters()]
+    for _ in range(4):
+        metrics = agent.update(buffer.sample(64, gen))
+    assert all(torch.isfinite(v).all() for v in metrics.values())
+    assert any(not torch.equal(a, b) for a, b in zip(before, agent.actor.parameters()))
+    spec = ALGORITHMS[algo]
+    assert ("losses/disc_loss" in metrics) == spec.use_discriminator
+    actions = agent.act(buffer.sample(3, gen).obs, candidates=7)
+    assert actions.shape == (3, 2) and actions.abs().max() <= 1
+
+
+def test_policy_delay_updates_the_actor_every_d_steps(buffer):
+    agent = Agent(small_config("dql", policy_delay=3), 5, 2)
+    gen = torch.Generator().manual_seed(0)
+    actor_steps = ["losses/actor_loss" in agent.update(buffer.sample(64, gen)) for _ in range(6)]
+    assert actor_steps == [True, False, False, True, False, False]
+
+
+def test_confidence_weight_enters_the_dmgdp_update_and_not_the_ablation(buffer):
+    gen = torch.Generator().manual_seed(0)
+    batch = buffer.sample(64, gen)
+    with_conf = Agent(small_config("dmgdp"), 5, 2).update(batch)
+    without = Agent(small_config("dmgdp-noconf"), 5, 2).update(batch)
+    assert with_conf["disc/confidence"].item() != pytest.approx(1.0)
+    assert without["disc/confidence"].item() == pytest.approx(1.0)
+
+
+def test_ema_actor_copies_before_ema_start_then_averages(buffer):
+    agent = Agent(small_config("bc", ema_start=5, ema_every=1), 5, 2)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        agent.update(buffer.sample(64, gen))
+    for p, q in zip(agent.actor.parameters(), agent.actor_target.parameters()):
+        torch.testing.assert_close(p, q)
+    for _ in range(5):
+        agent.update(buffer.sample(64, gen))
+    assert any(not torch.equal(p, q) for p, q in zip(agent.actor.parameters(), agent.actor_target.parameters()))
+
+
+def test_training_state_round_trip_continues_identically(buffer):
+    torch.manual_seed(0)
+    a = Agent(small_config("dmgdp"), 5, 2)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        a.update(buffer.sample(64, gen))
+    saved = io.BytesIO()
+    torch.save(a.training_state(), saved)  # as a checkpoint does: no tensors shared between a and b
+    saved.seek(0)
+    b = Agent(small_config("dmgdp"), 5, 2)
+    b.load_training_state(torch.load(saved))
+    batch = buffer.sample(64, gen)
+    torch.manual_seed(7)
+    ma = a.update(batch)
+    torch.manual_seed(7)
+    mb = b.update(batch)
+    for k in ma:
+        torch.testing.assert_close(ma[k], mb[k])
+    for p, q in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(p, q)
+
+
+def test_task_presets_and_overrides():
+    assert parse_task("d4rlgen/halfcheetah/medium-replay-v0") == ("halfcheetah", "medium-replay")
+    assert parse_task("hopper-medium-expert-v2") == ("hopper", "medium-expert")
+    assert parse_task("antmaze-umaze-diverse-v2") == ("antmaze", "umaze-diverse")
+    assert parse_task("test/hopper/random-v0") is None
+    assert task_preset("d4rlgen/halfcheetah/medium-replay-v0")["grad_clip"] == 2.0
+    cfg = TrainConfig.for_task("antmaze-large-play-v2", "dmgdp", **parse_overrides(["lam=6", "policy_delay=1"]))
+    assert (cfg.lam, cfg.grad_clip, cfg.max_q_backup, cfg.reward_scale, cfg.policy_delay) == (6.0, 10.0, True, 4.0, 1)
+    with pytest.raises(ValueError, match="unknown algo"):
+        TrainConfig(algo="sac")
+    with pytest.raises(ValueError, match="score_c"):
+        TrainConfig(score_c=1.0)
+    with pytest.raises(ValueError, match="bad override"):
+        parse_overrides(["nonsense=1"])
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_max_q_backup_runs(buffer):
+    agent = Agent(small_config("dmgdp", max_q_backup=True, backup_samples=4), 5, 2)
+    m = agent.update(buffer.sample(64, torch.Generator().manual_seed(0)))
+    assert np.isfinite(m["losses/critic_loss"].item())

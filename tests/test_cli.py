@@ -1,0 +1,139 @@
+"""Every CLI verb through a subprocess: train (learning, kill and resume), eval, bench, toy; bad checkpoints."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+import torch
+
+from dmgdp_core.checkpoint import CheckpointError, agent_from_checkpoint, load_checkpoint
+from tests.conftest import DMGDP, ROOT, run_cli
+
+SMALL = ["--set", "hidden_dim=32", "--set", "disc_hidden=32,32", "--set", "batch_size=64"]
+
+
+def read_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def trained(datasets_root, tmp_path_factory):
+    """A short dmgdp run with evaluation, shared by the tests below."""
+    out = tmp_path_factory.mktemp("run") / "dmgdp"
+    run_cli("train", "--dataset", "test/hopper/random-v0", "--algo", "dmgdp", "--steps", "600", "--out", str(out),
+            "--eval-every", "300", "--eval-episodes", "2", *SMALL, "--set", "log_every=50",
+            "--set", "discount=0.9", "--set", "eval_candidates=4", env_root=datasets_root)
+    return out
+
+
+def test_train_writes_metrics_checkpoint_tensorboard_and_plot(trained):
+    rows = read_rows(trained / "metrics.csv")
+    assert [int(r["step"]) for r in rows] == list(range(50, 601, 50))
+    assert {"losses/critic_loss", "losses/bc_loss", "losses/disc_loss", "charts/steps_per_s"} <= set(rows[0])
+    evals = read_rows(trained / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [300, 600] and "eval/normalized_score" in evals[0]
+    assert any((trained / "tb").iterdir())
+    assert (trained / "learning_curves.png").stat().st_size > 1000
+    payload = load_checkpoint(trained / "checkpoint.pt")
+    assert payload["step"] == 600 and payload["config"]["algo"] == "dmgdp"
+    assert payload["dataset"]["dataset_id"] == "test/hopper/random-v0"
+
+
+def test_training_lowers_the_critic_and_diffusion_losses(trained):
+    rows = read_rows(trained / "metrics.csv")
+    first, last = rows[0], rows[-1]
+    assert float(last["losses/critic_loss"]) < 0.5 * float(first["losses/critic_loss"])
+    assert float(last["losses/bc_loss_unweighted"]) < 0.8 * float(first["losses/bc_loss_unweighted"])
+
+
+def test_eval_reports_returns_and_normalised_score(trained, datasets_root):
+    proc = run_cli("eval", str(trained / "checkpoint.pt"), "--episodes", "2", "--candidates", "5",
+                   env_root=datasets_root)
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(result["returns"]) == 2
+    expected = 100 * (result["return_mean"] + 20.272305) / (3234.3 + 20.272305)
+    assert result["normalized_score_mean"] == pytest.approx(expected)
+
+
+def test_killed_run_resumes_to_the_same_parameters(datasets_root, tmp_path):
+    args = ["train", "--dataset", "test/hopper/random-v0", "--algo", "dmgdp", "--steps", "1500", *SMALL,
+            "--eval-every", "0", "--set", "checkpoint_every=100", "--set", "log_every=100"]
+    run_cli(*args, "--out", str(tmp_path / "straight"), env_root=datasets_root)
+
+    out = tmp_path / "killed"
+    env = dict(os.environ, MINARI_DATASETS_PATH=str(datasets_root), OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([*DMGDP, *args, "--out", str(out)], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (out / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    killed_at = load_checkpoint(out / "checkpoint.pt")["step"]
+    assert 100 <= killed_at < 1500
+
+    run_cli(*args, "--out", str(out), "--resume", env_root=datasets_root)
+    a, _ = agent_from_checkpoint(tmp_path / "straight" / "checkpoint.pt")
+    b, payload = agent_from_checkpoint(out / "checkpoint.pt")
+    assert payload["step"] == 1500
+    for (name, p), q in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(p, q), name
+    steps = [int(r["step"]) for r in read_rows(out / "metrics.csv")]
+    assert steps == list(range(100, 1501, 100))
+
+
+def test_train_refuses_to_overwrite_and_resume_refuses_other_settings(trained, datasets_root):
+    base = ["train", "--dataset", "test/hopper/random-v0", "--out", str(trained), "--steps", "700", *SMALL]
+    proc = run_cli(*base, env_root=datasets_root, check=False)
+    assert proc.returncode == 2 and "--resume" in proc.stderr
+    proc = run_cli(*base, "--resume", "--set", "lam=3.0", env_root=datasets_root, check=False)
+    assert proc.returncode == 2 and "lam=1.0 (now 3.0)" in proc.stderr
+
+
+def test_missing_dataset_is_a_clear_cli_error(datasets_root, tmp_path):
+    proc = run_cli("train", "--dataset", "test/none/missing-v0", "--out", str(tmp_path / "x"), "--steps", "5",
+                   env_root=datasets_root, check=False)
+    assert proc.returncode == 2 and "not found" in proc.stderr and "MINARI_DATASETS_PATH" in proc.stderr
+
+
+def test_bad_checkpoints_are_refused_with_the_reason(trained, tmp_path):
+    good = (trained / "checkpoint.pt").read_bytes()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good[: len(good) // 2])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_checkpoint(truncated)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "nothing.pt")
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(2)}, foreign)
+    with pytest.raises(CheckpointError, match="not a DMGDP checkpoint"):
+        load_checkpoint(foreign)
+    future = tmp_path / "future.pt"
+    torch.save({**load_checkpoint(trained / "checkpoint.pt"), "format_version": 99}, future)
+    with pytest.raises(CheckpointError, match="format version 99"):
+        load_checkpoint(future)
+    proc = run_cli("eval", str(truncated), check=False)
+    assert proc.returncode == 2 and "truncated.pt" in proc.stderr
+
+
+def test_bench_train_step_prints_json_last(tmp_path):
+    proc = run_cli("bench", "train-step", "--algo", "dql", "--obs-dim", "5", "--act-dim", "2", "--batch", "32",
+                   "--steps", "5")
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["steps_per_s"] > 0 and result["algo"] == "dql"
+
+
+def test_toy_writes_figure1_png_and_json(tmp_path):
+    run_cli("toy", "--out", str(tmp_path / "toy"), "--steps", "40")
+    summary = json.loads((tmp_path / "toy" / "figure1.json").read_text())
+    assert set(summary["figures"]) == {"behaviour", "dmgdp", "dql", "td3bc-gan"}
+    for figures in summary["figures"].values():
+        assert 0 <= figures["high_reward_fraction"] <= 1 and 0 <= figures["off_support_fraction"] <= 1
+    assert summary["figures"]["behaviour"]["off_support_fraction"] == 0
+    assert (tmp_path / "toy" / "figure1.png").stat().st_size > 10_000
