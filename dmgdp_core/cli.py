@@ -38,9 +38,10 @@ def _toy(args: argparse.Namespace) -> int:
     from .toy import run_toy
 
     summary = run_toy(args.out, steps=args.steps, seed=args.seed)
-    print(f"{'policy':<12} {'high-reward':>12} {'mean reward':>12} {'off-support':>12}")
+    print(f"{'policy':<12} {'high-reward':>12} {'mean reward':>12} {'off-support':>12} {'centre cover':>12}")
     for name, f in summary["figures"].items():
-        print(f"{name:<12} {f['high_reward_fraction']:>12.3f} {f['mean_reward']:>12.3f} {f['off_support_fraction']:>12.3f}")
+        print(f"{name:<12} {f['high_reward_fraction']:>12.3f} {f['mean_reward']:>12.3f} "
+              f"{f['off_support_fraction']:>12.3f} {f['center_coverage']:>12.3f}")
     print(f"wrote {args.out}/figure1.png and {args.out}/figure1.json")
     print(json.dumps(summary["figures"]))
     return 0

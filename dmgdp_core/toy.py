@@ -91,18 +91,21 @@ def toy_config(algo: str, steps: int, seed: int) -> TrainConfig:
 
 @dataclass
 class ToyFigures:
-    high_reward_fraction: float
-    mean_reward: float
-    off_support_fraction: float
+    high_reward_fraction: float  # sampled actions in the central disk
+    mean_reward: float  # ground-truth reward of the sampled actions
+    off_support_fraction: float  # sampled actions farther than SUPPORT_RADIUS from every data action
+    center_coverage: float  # high-reward data actions with a sample within SUPPORT_RADIUS: does the
+    # policy represent the high-reward part of the distribution, or collapse onto one point of it?
 
 
 def measure(samples: np.ndarray, data_actions: np.ndarray) -> ToyFigures:
-    d2 = ((samples[:, None, :] - data_actions[None, :, :]) ** 2).sum(-1)
-    nearest = np.sqrt(d2.min(axis=1))
+    dist = np.sqrt(((samples[:, None, :] - data_actions[None, :, :]) ** 2).sum(-1))  # [samples, data]
+    high = np.linalg.norm(data_actions - CENTER, axis=1) <= CENTER_RADIUS
     return ToyFigures(
         high_reward_fraction=float((np.linalg.norm(samples - CENTER, axis=1) <= CENTER_RADIUS).mean()),
         mean_reward=float(reward(samples).mean()),
-        off_support_fraction=float((nearest > SUPPORT_RADIUS).mean()),
+        off_support_fraction=float((dist.min(axis=1) > SUPPORT_RADIUS).mean()),
+        center_coverage=float((dist[:, high].min(axis=0) <= SUPPORT_RADIUS).mean()),
     )
 
 
@@ -149,8 +152,8 @@ def plot_figure1(path: Path, data_actions: np.ndarray, rewards: np.ndarray, samp
         ax.add_patch(plt.Circle(CENTER, CENTER_RADIUS, fill=False, color="red", lw=1))
         ax.plot(*np.vstack([TRIANGLE, TRIANGLE[:1]]).T, color="grey", lw=0.5)
         f = results[key]
-        ax.set_title(f"{title}\nhigh-reward {f['high_reward_fraction']:.0%}, "
-                     f"off-support {f['off_support_fraction']:.0%}", fontsize=9)
+        ax.set_title(f"{title}\nhigh-reward {f['high_reward_fraction']:.0%}, off-support "
+                     f"{f['off_support_fraction']:.0%}\ncentre coverage {f['center_coverage']:.0%}", fontsize=9)
         ax.set_xlim(-1, 1)
         ax.set_ylim(-1, 1)
         ax.set_aspect("equal")
