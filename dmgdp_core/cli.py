@@ -1,4 +1,4 @@
-"""`dmgdp`: train, eval, toy, bench."""
+"""`dmgdp`: train, eval, export, toy, bench."""
 
 from __future__ import annotations
 
@@ -47,6 +47,17 @@ def _toy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from export.onnx_export import export_checkpoint
+
+    report = export_checkpoint(args.checkpoint, args.out, candidates=args.candidates, verify=args.verify)
+    diff = report.get("max_abs_action_diff")
+    print(f"wrote {args.out}: {report['nodes']} nodes, K = {args.candidates}"
+          + (f", verified against torch: max |action diff| = {diff:.2e}" if diff is not None else ""))
+    print(json.dumps(report))
+    return 0
+
+
 def _bench_train_step(args: argparse.Namespace) -> int:
     from .bench import bench_train_step, print_bench
 
@@ -87,6 +98,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_toy)
 
+    p = sub.add_parser("export", help="export a checkpoint to ONNX, the reverse chain unrolled")
+    p.add_argument("checkpoint")
+    p.add_argument("--out", required=True, help="the .onnx file to write (atomically)")
+    p.add_argument("--candidates", type=int, default=1, help="K sampled actions, argmax over min-Q in the graph")
+    p.add_argument("--verify", action="store_true", help="compare with torch first (max |diff| <= 1e-5)")
+    p.set_defaults(func=_export)
+
     bench = sub.add_parser("bench", help="benchmarks (last line: one JSON object)")
     bsub = bench.add_subparsers(dest="bench", required=True)
     p = bsub.add_parser("train-step", help="gradient steps per second on synthetic data")
@@ -102,13 +120,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from export.onnx_export import ExportError
+
     from .checkpoint import CheckpointError
     from .data import DatasetError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (DatasetError, CheckpointError, FileExistsError, ValueError) as exc:
+    except (DatasetError, CheckpointError, ExportError, FileExistsError, ValueError) as exc:
         print(f"dmgdp {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -47,6 +47,7 @@ class Trainer:
         self.agent = Agent(config, self.info.obs_dim, self.info.act_dim).to(config.device)
         self.sampler = torch.Generator(device=config.device).manual_seed(config.seed)
         self.start_step = 0
+        self.last_eval: dict | None = None  # the latest evaluation summary, saved in checkpoints
         if resume and self.ckpt_path.exists():
             self._resume()
 
@@ -65,6 +66,7 @@ class Trainer:
         self.agent.load_training_state(payload["agent"])
         restore_rng_state(payload["rng"], self.sampler)
         self.start_step = int(payload["step"])
+        self.last_eval = payload.get("eval")
         self._truncate_csv(self.out_dir / "metrics.csv", self.start_step)
         self._truncate_csv(self.out_dir / "eval.csv", self.start_step)
 
@@ -91,7 +93,6 @@ class Trainer:
         counts: dict[str, int] = {}
         bar = tqdm(total=cfg.steps, initial=self.start_step, disable=not self.progress, unit="step",
                    dynamic_ncols=True, desc=f"{cfg.algo} {self.info.dataset_id}")
-        last_eval: dict | None = None
         window_start, window_step = time.perf_counter(), self.start_step
         try:
             for step in range(self.start_step + 1, cfg.steps + 1):
@@ -110,14 +111,14 @@ class Trainer:
                     bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in row.items()
                                      if k in ("losses/critic_loss", "losses/bc_loss", "losses/disc_loss")})
                 if cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.steps):
-                    last_eval = self.evaluate(step, writer)
+                    self.last_eval = self.evaluate(step, writer)
                 if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                     self.save(step)
         finally:
             bar.close()
             writer.close()
         self.plot()
-        return {"step": self.agent.step, "eval": last_eval}
+        return {"step": self.agent.step, "eval": self.last_eval}
 
     # ------------------------------------------------------------------ pieces
     def evaluate(self, step: int, writer) -> dict | None:
@@ -162,7 +163,7 @@ class Trainer:
         save_checkpoint(self.ckpt_path, {
             "config": self.config.to_dict(), "agent": self.agent.training_state(), "step": step,
             "normalizer": self.normalizer.to_dict(), "dataset": self.info.to_dict(),
-            "rng": rng_state(self.sampler),
+            "rng": rng_state(self.sampler), "eval": self.last_eval,
         })
 
     def plot(self) -> None:

@@ -1,0 +1,51 @@
+"""The ONNX model contract: input/output names and shapes, and metadata keys.
+
+Imported by both the exporter and the runtime, and nothing else: numpy-free and torch-free.
+
+Inputs (float32):
+  observation       [B, obs_dim]               raw environment observation
+  noise             [B, K, N + 1, act_dim]     slot 0 is a^N, slot k the z of reverse step N - k + 1
+  prev_observation  [B, obs_dim]               the previous step's observation (for the OOD score)
+  prev_action       [B, act_dim]               the action taken at the previous step, environment units
+Outputs (float32):
+  action     [B, act_dim]   chosen action, clipped to the environment's bounds
+  q_value    [B]            min(Q1, Q2) of the chosen action (0 for models without a critic selection)
+  ood_score  [B]            discriminator D on (prev_observation, prev_action, observation, action):
+                            near 1 looks like the training data, near 0 does not (1 where no D exists)
+"""
+
+CONTRACT_VERSION = "1"
+
+OBSERVATION = "observation"
+NOISE = "noise"
+PREV_OBSERVATION = "prev_observation"
+PREV_ACTION = "prev_action"
+INPUTS = (OBSERVATION, NOISE, PREV_OBSERVATION, PREV_ACTION)
+
+ACTION = "action"
+Q_VALUE = "q_value"
+OOD_SCORE = "ood_score"
+OUTPUTS = (ACTION, Q_VALUE, OOD_SCORE)
+
+# metadata_props keys (all values are strings; lists and dicts are JSON)
+META_CONTRACT_VERSION = "dmgdp.contract_version"
+META_OBS_DIM = "dmgdp.obs_dim"
+META_ACT_DIM = "dmgdp.act_dim"
+META_ACTION_LOW = "dmgdp.action_low"
+META_ACTION_HIGH = "dmgdp.action_high"
+META_N_TIMESTEPS = "dmgdp.n_timesteps"
+META_CANDIDATES = "dmgdp.candidates"
+META_ALGO = "dmgdp.algo"
+META_DATASET_ID = "dmgdp.dataset_id"
+META_DATASET_SHA256 = "dmgdp.dataset_sha256"
+META_ENV_ID = "dmgdp.env_id"
+META_TRAINING_STEPS = "dmgdp.training_steps"
+META_EVAL_SCORE = "dmgdp.eval_normalized_score"
+META_CHECKPOINT_SHA256 = "dmgdp.checkpoint_sha256"
+META_CONFIG = "dmgdp.config"
+META_OOD_QUANTILES = "dmgdp.ood_quantiles"  # JSON {"q01": .., "q05": .., "q50": ..} of D over the training pairs
+META_OOD_THRESHOLD = "dmgdp.ood_threshold"  # default alarm threshold: the 1 % quantile
+
+REQUIRED_META = (META_CONTRACT_VERSION, META_OBS_DIM, META_ACT_DIM, META_ACTION_LOW, META_ACTION_HIGH,
+                 META_N_TIMESTEPS, META_CANDIDATES, META_ALGO, META_DATASET_ID, META_CHECKPOINT_SHA256,
+                 META_CONFIG)

@@ -1,0 +1,263 @@
+"""`dmgdp export`: a checkpoint -> one ONNX graph holding the whole policy.
+
+The graph holds observation normalisation, the N reverse steps of Eq. 10 unrolled (no loop), the
+K-candidate selection by argmax over min(Q'_1, Q'_2), the action bounds, and the discriminator's
+OOD score. Noise is an input, so outputs are reproducible and the runtime owns the generator.
+
+Work that is the same in every step is done once, at export time or once per call:
+- the time embedding of step i enters the first layer as a constant vector c_i = W_t t(i) + b;
+- the state's share of the first layer, W_s s, is computed once per call, not once per step;
+- the reverse-step coefficient beta_i / sqrt(alpha_i (1 - abar_i)) is folded into the last layer.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from dmgdp_core.checkpoint import agent_from_checkpoint, atomic_write
+from dmgdp_core.data import Normalizer
+
+from . import contract as C
+
+OPSET = 18
+
+
+class ExportError(ValueError):
+    """A checkpoint that cannot be exported, or an export that fails verification."""
+
+
+def _linear_layers(seq: nn.Sequential) -> list[nn.Linear]:
+    return [m for m in seq if isinstance(m, nn.Linear)]
+
+
+class GraphBuilder:
+    """A thin helper over onnx.helper: named initializers and nodes with fresh output names."""
+
+    def __init__(self):
+        from onnx import helper, numpy_helper
+
+        self.helper, self.numpy_helper = helper, numpy_helper
+        self.nodes, self.initializers, self._count = [], [], 0
+
+    def const(self, value, name: str = "c") -> str:
+        arr = np.asarray(value)
+        arr = arr.astype(np.int64 if arr.dtype.kind in "iu" else np.float32)
+        name = self._fresh(name)
+        self.initializers.append(self.numpy_helper.from_array(arr, name))
+        return name
+
+    def op(self, op_type: str, *inputs: str, n_out: int = 1, **attrs):
+        outs = [self._fresh(op_type.lower()) for _ in range(n_out)]
+        self.nodes.append(self.helper.make_node(op_type, list(inputs), outs, **attrs))
+        return outs[0] if n_out == 1 else outs
+
+    def _fresh(self, base: str) -> str:
+        self._count += 1
+        return f"{base}_{self._count}"
+
+    def linear(self, x: str, layer: nn.Linear, scale: float = 1.0) -> str:
+        w = layer.weight.detach().double().numpy().T * scale
+        b = layer.bias.detach().double().numpy() * scale
+        return self.op("Gemm", x, self.const(w, "w"), self.const(b, "b"))
+
+    def mlp_tail(self, h: str, layers: list[nn.Linear], last_scale: float = 1.0) -> str:
+        """Mish after the given pre-activation, then the remaining Linear + Mish layers."""
+        h = self.op("Mish", h)
+        for layer in layers[:-1]:
+            h = self.op("Mish", self.linear(h, layer))
+        return self.linear(h, layers[-1], last_scale)
+
+
+def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidates: int):
+    """The ONNX GraphProto of the policy. Only diffusion actors export (their chain is the product)."""
+    from dmgdp_core.policies import DiffusionPolicy
+
+    actor = agent.actor
+    if not isinstance(actor, DiffusionPolicy):
+        raise ExportError(f"only diffusion policies export; this checkpoint's algo is {agent.config.algo!r}")
+    g = GraphBuilder()
+    obs_dim, act_dim, n = agent.obs_dim, agent.act_dim, actor.n_timesteps
+    k = candidates
+    low, high = np.asarray(action_low, np.float64), np.asarray(action_high, np.float64)
+    center, half = (high + low) / 2, (high - low) / 2
+
+    # normalisation in
+    obs_n = g.op("Mul", g.op("Sub", C.OBSERVATION, g.const(normalizer.obs_mean)), g.const(1.0 / normalizer.obs_std))
+    obs_k = obs_n if k == 1 else g.op("Reshape", g.op("Tile", g.op("Unsqueeze", obs_n, g.const([1])),
+                                                        g.const([1, k, 1])), g.const([-1, obs_dim]))
+    noise = g.op("Reshape", C.NOISE, g.const([-1, n + 1, act_dim]))
+    slots = g.op("Split", noise, g.const([1] * (n + 1)), axis=1, n_out=n + 1)
+    slots = [g.op("Squeeze", s, g.const([1])) for s in slots]
+
+    # the unrolled reverse chain, Eq. 10
+    den = actor.denoiser
+    layers = _linear_layers(den.body)
+    first = layers[0]
+    w_a, w_t, w_s = torch.split(first.weight.detach().double(), [act_dim, den.time_mlp[-1].out_features, obs_dim], 1)
+    state_proj = g.op("MatMul", obs_k, g.const(w_s.numpy().T))  # once per call, shared by every step
+    sched = actor.schedule
+    a = slots[0]
+    for slot, i in enumerate(range(n, 0, -1), start=1):
+        with torch.no_grad():
+            t_emb = den.time_mlp(torch.tensor([i])).double()[0]
+        c_i = (w_t @ t_emb + first.bias.detach().double()).numpy()  # constant per step
+        pre = g.op("Add", g.op("Add", g.op("MatMul", a, g.const(w_a.numpy().T)), state_proj), g.const(c_i))
+        k_i = -float(sched.reverse_eps_coef[i - 1])
+        scaled_eps = g.mlp_tail(pre, layers[1:], last_scale=k_i)  # = -coef_i * eps_theta
+        a = g.op("Add", g.op("Mul", a, g.const(float(sched.reverse_x_coef[i - 1]))), scaled_eps)
+        sigma = float(sched.reverse_sigma[i - 1])
+        if sigma > 0:
+            a = g.op("Add", a, g.op("Mul", slots[slot], g.const(sigma)))
+    a = g.op("Clip", a, g.const(-1.0), g.const(1.0))
+
+    # Q of every candidate, argmax selection
+    critic = agent.critic_target
+    x = g.op("Concat", obs_k, a, axis=1)
+    q1 = g.mlp_tail(g.linear(x, _linear_layers(critic.q1)[0]), _linear_layers(critic.q1)[1:])
+    q2 = g.mlp_tail(g.linear(x, _linear_layers(critic.q2)[0]), _linear_layers(critic.q2)[1:])
+    q = g.op("Min", q1, q2)  # [B*K, 1]
+    if k == 1:
+        a_sel, q_sel = a, g.op("Squeeze", q, g.const([1]))
+    else:
+        q_bk = g.op("Reshape", q, g.const([-1, k]))
+        idx = g.op("ArgMax", q_bk, axis=1, keepdims=1)  # [B, 1]
+        q_sel = g.op("Squeeze", g.op("GatherElements", q_bk, idx, axis=1), g.const([1]))
+        a_bk = g.op("Reshape", a, g.const([-1, k, act_dim]))
+        idx3 = g.op("Expand", g.op("Unsqueeze", idx, g.const([2])), g.op("Concat", g.op("Shape", idx), g.const([act_dim]), axis=0))
+        a_sel = g.op("Squeeze", g.op("GatherElements", a_bk, idx3, axis=1), g.const([1]))
+    g.nodes.append(g.helper.make_node("Identity", [q_sel], [C.Q_VALUE]))
+    g.nodes.append(g.helper.make_node("Add", [g.op("Mul", a_sel, g.const(half)), g.const(center)], [C.ACTION]))
+
+    # OOD score: the stacked discriminator on (prev s, prev a, s, a)
+    if agent.discriminator is not None:
+        prev_n = g.op("Mul", g.op("Sub", C.PREV_OBSERVATION, g.const(normalizer.obs_mean)),
+                      g.const(1.0 / normalizer.obs_std))
+        prev_a = g.op("Mul", g.op("Sub", C.PREV_ACTION, g.const(center)), g.const(1.0 / half))
+        d_in = g.op("Concat", prev_n, prev_a, obs_n, a_sel, axis=1)
+        net = agent.discriminator.net
+        d = d_in
+        for layer, act in ((net[0], "LeakyRelu"), (net[2], "LeakyRelu"), (net[4], "Sigmoid")):
+            d = g.linear(d, layer)
+            d = g.op(act, d, alpha=0.01) if act == "LeakyRelu" else g.op(act, d)
+        g.nodes.append(g.helper.make_node("Squeeze", [d, g.const([1])], [C.OOD_SCORE]))
+    else:  # no discriminator: a constant 1 per row, shaped like q_value
+        g.nodes.append(g.helper.make_node("Add", [g.op("Mul", q_sel, g.const(0.0)), g.const(1.0)], [C.OOD_SCORE]))
+
+    from onnx import TensorProto
+
+    vi = g.helper.make_tensor_value_info
+    inputs = [vi(C.OBSERVATION, TensorProto.FLOAT, ["batch", obs_dim]),
+              vi(C.NOISE, TensorProto.FLOAT, ["batch", k, n + 1, act_dim]),
+              vi(C.PREV_OBSERVATION, TensorProto.FLOAT, ["batch", obs_dim]),
+              vi(C.PREV_ACTION, TensorProto.FLOAT, ["batch", act_dim])]
+    outputs = [vi(C.ACTION, TensorProto.FLOAT, ["batch", act_dim]), vi(C.Q_VALUE, TensorProto.FLOAT, ["batch"]),
+               vi(C.OOD_SCORE, TensorProto.FLOAT, ["batch"])]
+    return g.helper.make_graph(g.nodes, "dmgdp_policy", inputs, outputs, g.initializers)
+
+
+@torch.no_grad()
+def torch_reference(agent, normalizer: Normalizer, action_low, action_high, obs, noise, prev_obs, prev_act):
+    """The same computation in torch eager, from the same checkpoint: what `--verify` compares with."""
+    low, high = np.asarray(action_low), np.asarray(action_high)
+    center, half = torch.tensor((high + low) / 2, dtype=torch.float32), torch.tensor((high - low) / 2, dtype=torch.float32)
+    mean, std = torch.from_numpy(normalizer.obs_mean), torch.from_numpy(normalizer.obs_std)
+    obs_n = (torch.as_tensor(obs) - mean) / std
+    b, k, n1, a_dim = noise.shape
+    obs_k = obs_n.repeat_interleave(k, dim=0)
+    a = agent.actor.sample(obs_k, torch.as_tensor(noise).reshape(b * k, n1, a_dim))
+    q = agent.critic_target.q_min(obs_k, a).view(b, k)
+    idx = q.argmax(dim=1)
+    a_sel = a.view(b, k, a_dim)[torch.arange(b), idx]
+    q_sel = q[torch.arange(b), idx]
+    if agent.discriminator is not None:
+        prev_n = (torch.as_tensor(prev_obs) - mean) / std
+        prev_a = (torch.as_tensor(prev_act) - center) / half
+        ood = agent.discriminator(prev_n, prev_a, obs_n, a_sel)
+    else:
+        ood = torch.ones(b)
+    return (center + half * a_sel).numpy(), q_sel.numpy(), ood.numpy()
+
+
+def _ood_quantiles(agent, normalizer: Normalizer, dataset: str, samples: int = 20_000) -> dict | None:
+    """Quantiles of D over the training data's neighbour pairs, so users can threshold the OOD score."""
+    from dmgdp_core.data import DatasetError, load_dataset
+
+    if agent.discriminator is None:
+        return None
+    try:
+        t, _ = load_dataset(dataset)
+    except DatasetError:
+        return None
+    idx = np.flatnonzero(t.has_next)
+    idx = np.random.default_rng(0).choice(idx, min(samples, len(idx)), replace=False)
+    with torch.no_grad():
+        d = agent.discriminator(torch.from_numpy(normalizer.normalize(t.observations[idx])),
+                                torch.from_numpy(t.actions[idx]),
+                                torch.from_numpy(normalizer.normalize(t.next_observations[idx])),
+                                torch.from_numpy(t.next_actions[idx])).numpy()
+    return {f"q{p:02d}": float(np.quantile(d, p / 100)) for p in (1, 5, 50)}
+
+
+def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int = 1, verify: bool = False,
+                      verify_samples: int = 64, tolerance: float = 1e-5) -> dict:
+    """Write the ONNX model atomically; with `verify`, compare it with torch first and refuse a mismatch."""
+    import onnx
+
+    if candidates < 1:
+        raise ExportError(f"candidates must be >= 1, got {candidates}")
+    agent, payload = agent_from_checkpoint(checkpoint)
+    agent.eval()
+    normalizer = Normalizer.from_dict(payload["normalizer"])
+    info = payload["dataset"]
+    graph = build_graph(agent, normalizer, info["action_low"], info["action_high"], candidates)
+    model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", OPSET)],
+                                   producer_name="dmgdp")
+    model.ir_version = 8
+    quantiles = _ood_quantiles(agent, normalizer, payload["config"]["dataset"])
+    eval_summary = payload.get("eval") or {}
+    meta = {
+        C.META_CONTRACT_VERSION: C.CONTRACT_VERSION, C.META_OBS_DIM: str(agent.obs_dim),
+        C.META_ACT_DIM: str(agent.act_dim), C.META_ACTION_LOW: json.dumps(info["action_low"]),
+        C.META_ACTION_HIGH: json.dumps(info["action_high"]), C.META_N_TIMESTEPS: str(agent.actor.n_timesteps),
+        C.META_CANDIDATES: str(candidates), C.META_ALGO: payload["config"]["algo"],
+        C.META_DATASET_ID: info["dataset_id"], C.META_DATASET_SHA256: info["sha256"],
+        C.META_ENV_ID: info.get("env_id") or "", C.META_TRAINING_STEPS: str(payload["step"]),
+        C.META_EVAL_SCORE: str(eval_summary.get("normalized_score_mean", "")),
+        C.META_CHECKPOINT_SHA256: hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
+        C.META_CONFIG: json.dumps(payload["config"]),
+    }
+    if quantiles:
+        meta[C.META_OOD_QUANTILES] = json.dumps(quantiles)
+        meta[C.META_OOD_THRESHOLD] = str(quantiles["q01"])
+    onnx.helper.set_model_props(model, meta)
+    onnx.checker.check_model(model)
+    data = model.SerializeToString()
+    report = {"out": str(out), "nodes": len(graph.node), "candidates": candidates}
+    if verify:
+        report["max_abs_action_diff"] = verify_model(data, agent, normalizer, info, candidates, verify_samples)
+        if not report["max_abs_action_diff"] <= tolerance:
+            raise ExportError(f"export of {checkpoint} failed verification: max |action(onnx) - action(torch)| = "
+                              f"{report['max_abs_action_diff']:.3g} > {tolerance}; nothing was written")
+    atomic_write(out, lambda f: f.write(data))
+    return report
+
+
+def verify_model(model_bytes: bytes, agent, normalizer, info, candidates: int, samples: int) -> float:
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(0)
+    obs_dim, act_dim, n = agent.obs_dim, agent.act_dim, agent.actor.n_timesteps
+    obs = (normalizer.obs_mean + normalizer.obs_std * rng.standard_normal((samples, obs_dim))).astype(np.float32)
+    prev = (normalizer.obs_mean + normalizer.obs_std * rng.standard_normal((samples, obs_dim))).astype(np.float32)
+    prev_act = rng.uniform(info["action_low"], info["action_high"], (samples, act_dim)).astype(np.float32)
+    noise = rng.standard_normal((samples, candidates, n + 1, act_dim)).astype(np.float32)
+    session = ort.InferenceSession(model_bytes, providers=["CPUExecutionProvider"])
+    got = session.run(None, {C.OBSERVATION: obs, C.NOISE: noise, C.PREV_OBSERVATION: prev, C.PREV_ACTION: prev_act})
+    want = torch_reference(agent, normalizer, info["action_low"], info["action_high"], obs, noise, prev, prev_act)
+    return float(np.abs(got[0] - want[0]).max())

@@ -1,0 +1,101 @@
+"""ONNX export: parity with torch (K = 1 and K > 1), metadata, atomic writes, refused checkpoints."""
+
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from dmgdp_core.bench import synthetic_transitions
+from dmgdp_core.config import TrainConfig
+from dmgdp_core.data import DatasetInfo, Normalizer
+from dmgdp_core.checkpoint import agent_from_checkpoint
+from dmgdp_core.train import Trainer
+from export import contract as C
+from export.onnx_export import ExportError, export_checkpoint, torch_reference
+from tests.conftest import run_cli
+
+
+def train_tiny(out, algo="dmgdp"):
+    t = synthetic_transitions(7, 3, size=3000, episode_len=100)
+    info = DatasetInfo("synthetic/tiny", None, None, 7, 3, [-2.0, -1.0, 0.0], [2.0, 1.0, 1.0], None, None,
+                       30, 3000, "0" * 64)
+    cfg = TrainConfig(dataset="synthetic/tiny", algo=algo, steps=30, hidden_dim=32, disc_hidden=(32, 32),
+                      batch_size=64, eval_every=0, log_every=10, checkpoint_every=30)
+    Trainer(cfg, out, data=(t, info), progress=False).run()
+    return out / "checkpoint.pt"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return train_tiny(tmp_path_factory.mktemp("exp"))
+
+
+@pytest.mark.parametrize("candidates", [1, 8])
+def test_onnx_matches_torch_on_the_same_noise(checkpoint, tmp_path, candidates):
+    out = tmp_path / "policy.onnx"
+    report = export_checkpoint(checkpoint, out, candidates=candidates, verify=True)
+    assert report["max_abs_action_diff"] <= 1e-5
+    agent, payload = agent_from_checkpoint(checkpoint)
+    norm, info = Normalizer.from_dict(payload["normalizer"]), payload["dataset"]
+    rng = np.random.default_rng(3)
+    obs = rng.standard_normal((5, 7)).astype(np.float32)
+    noise = rng.standard_normal((5, candidates, 6, 3)).astype(np.float32)
+    prev_act = np.zeros((5, 3), np.float32) + np.array([0.0, 0.0, 0.5], np.float32)
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    action, q, ood = session.run([C.ACTION, C.Q_VALUE, C.OOD_SCORE], {
+        C.OBSERVATION: obs, C.NOISE: noise, C.PREV_OBSERVATION: obs, C.PREV_ACTION: prev_act})
+    want = torch_reference(agent, norm, info["action_low"], info["action_high"], obs, noise, obs, prev_act)
+    np.testing.assert_allclose(action, want[0], atol=1e-5)
+    np.testing.assert_allclose(q, want[1], atol=1e-4, rtol=1e-5)
+    np.testing.assert_allclose(ood, want[2], atol=1e-5)
+    assert (action >= np.array([-2, -1, 0]) - 1e-6).all() and (action <= np.array([2, 1, 1]) + 1e-6).all()
+    assert ((ood > 0) & (ood < 1)).all()
+
+
+def test_k_candidates_pick_the_argmax_of_min_q(checkpoint, tmp_path):
+    out = tmp_path / "k.onnx"
+    export_checkpoint(checkpoint, out, candidates=6)
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((4, 7)).astype(np.float32)
+    noise = rng.standard_normal((4, 6, 6, 3)).astype(np.float32)
+    feeds = {C.OBSERVATION: obs, C.PREV_OBSERVATION: obs, C.PREV_ACTION: np.zeros((4, 3), np.float32)}
+    _, q_best, _ = session.run(None, {**feeds, C.NOISE: noise})
+    single = tmp_path / "k1.onnx"
+    export_checkpoint(checkpoint, single, candidates=1)
+    one = ort.InferenceSession(str(single), providers=["CPUExecutionProvider"])
+    q_each = np.stack([one.run(None, {**feeds, C.NOISE: noise[:, j:j + 1]})[1] for j in range(6)], axis=1)
+    np.testing.assert_allclose(q_best, q_each.max(axis=1), atol=1e-5)
+
+
+def test_metadata_says_how_the_model_was_made(checkpoint, tmp_path):
+    out = tmp_path / "m.onnx"
+    export_checkpoint(checkpoint, out, candidates=4)
+    meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    assert set(C.REQUIRED_META) <= set(meta)
+    assert meta[C.META_CONTRACT_VERSION] == C.CONTRACT_VERSION
+    assert (meta[C.META_OBS_DIM], meta[C.META_ACT_DIM], meta[C.META_CANDIDATES]) == ("7", "3", "4")
+    assert json.loads(meta[C.META_ACTION_LOW]) == [-2.0, -1.0, 0.0]
+    assert meta[C.META_ALGO] == "dmgdp" and meta[C.META_TRAINING_STEPS] == "30"
+    assert json.loads(meta[C.META_CONFIG])["hidden_dim"] == 32
+    assert len(meta[C.META_CHECKPOINT_SHA256]) == 64
+    inputs = [i.name for i in onnx.load(str(out)).graph.input]
+    assert inputs == list(C.INPUTS)
+
+
+def test_export_is_atomic_and_refuses_what_it_cannot_export(tmp_path):
+    ckpt = train_tiny(tmp_path / "vae", algo="gaussian")
+    out = tmp_path / "never.onnx"
+    with pytest.raises(ExportError, match="only diffusion policies export"):
+        export_checkpoint(ckpt, out)
+    assert not out.exists() and not list(tmp_path.glob(".never.onnx*"))
+
+
+def test_export_cli_verifies(checkpoint, tmp_path):
+    proc = run_cli("export", str(checkpoint), "--out", str(tmp_path / "cli.onnx"), "--candidates", "3", "--verify")
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["max_abs_action_diff"] <= 1e-5
+    bad = run_cli("export", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.onnx"), check=False)
+    assert bad.returncode == 2 and "missing.pt" in bad.stderr
