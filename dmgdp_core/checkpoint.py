@@ -38,8 +38,11 @@ def atomic_write(path: str | os.PathLike, write_fn) -> None:
 
 
 def rng_state(sampler: torch.Generator) -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
-            "sampler": sampler.get_state()}
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+             "sampler": sampler.get_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
 def restore_rng_state(state: dict[str, Any], sampler: torch.Generator) -> None:
@@ -47,6 +50,8 @@ def restore_rng_state(state: dict[str, Any], sampler: torch.Generator) -> None:
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
     sampler.set_state(state["sampler"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
