@@ -1,0 +1,84 @@
+"""The torch-free runtime: reproducible actions, metadata checks, refused models and observations."""
+
+import subprocess
+import sys
+
+import numpy as np
+import onnx
+import pytest
+
+from export import contract as C
+from export.onnx_export import export_checkpoint
+from export.runtime import ModelError, ObservationError, PolicyRuntime
+from tests.conftest import ROOT
+from tests.test_export import train_tiny
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rt")
+    path = root / "policy.onnx"
+    export_checkpoint(train_tiny(root / "run"), path, candidates=4)
+    return path
+
+
+def test_same_seed_same_actions_and_bounds_respected(model):
+    a, b = PolicyRuntime(model, seed=5), PolicyRuntime(model, seed=5)
+    obs = np.linspace(-1, 1, 7)
+    outs = [(a.act(obs), b.act(obs)) for _ in range(3)]
+    for x, y in outs:
+        np.testing.assert_array_equal(x.action, y.action)
+        assert x.action.shape == (3,) and np.isfinite(x.q_value) and 0 < x.ood_score < 1
+        assert (x.action >= [-2, -1, 0]).all() and (x.action <= [2, 1, 1]).all()
+    assert not np.array_equal(outs[0][0].action, outs[1][0].action)  # fresh noise each call
+    batch = a.act(np.zeros((5, 7)))
+    assert batch.action.shape == (5, 3) and batch.q_value.shape == (5,)
+    assert a.provenance["algo"] == "dmgdp" and a.provenance["training_steps"] == "30"
+
+
+def test_runtime_never_imports_torch(model):
+    code = ("import sys, numpy as np; from export.runtime import PolicyRuntime; "
+            f"p = PolicyRuntime({str(model)!r}, seed=0); p.act(np.zeros(7)); "
+            "assert 'torch' not in sys.modules, 'torch was imported'; print('ok')")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_expectations_are_checked(model):
+    with pytest.raises(ModelError, match="obs_dim = 7, expected 17"):
+        PolicyRuntime(model, obs_dim=17)
+    with pytest.raises(ModelError, match="action_high"):
+        PolicyRuntime(model, action_high=[1, 1, 1])
+    PolicyRuntime(model, obs_dim=7, act_dim=3, action_low=[-2, -1, 0], action_high=[2, 1, 1])
+
+
+def test_bad_model_files_are_refused_with_the_reason(model, tmp_path):
+    with pytest.raises(ModelError, match="does not exist"):
+        PolicyRuntime(tmp_path / "none.onnx")
+    truncated = tmp_path / "truncated.onnx"
+    truncated.write_bytes(model.read_bytes()[:1000])
+    with pytest.raises(ModelError, match="truncated.onnx could not be loaded"):
+        PolicyRuntime(truncated)
+    proto = onnx.load(str(model))
+    for prop in proto.metadata_props:
+        if prop.key == C.META_CONTRACT_VERSION:
+            prop.value = "999"
+    other = tmp_path / "other.onnx"
+    onnx.save(proto, str(other))
+    with pytest.raises(ModelError, match="contract version '999'"):
+        PolicyRuntime(other)
+    del proto.metadata_props[:]
+    bare = tmp_path / "bare.onnx"
+    onnx.save(proto, str(bare))
+    with pytest.raises(ModelError, match="not a DMGDP policy"):
+        PolicyRuntime(bare)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros(6), r"shape \[7\]"), (np.zeros((2, 8)), r"shape \[7\]"), ([], r"shape \[7\]"),
+    (np.array([np.nan] + [0.0] * 6), "NaN or Inf"), (np.array([np.inf] * 7), "NaN or Inf"),
+    ("seven", "numeric"),
+])
+def test_bad_observations_are_refused(model, bad, match):
+    with pytest.raises(ObservationError, match=match):
+        PolicyRuntime(model, seed=0).act(bad)
