@@ -66,6 +66,18 @@ def _bench_train_step(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_inference(args: argparse.Namespace) -> int:
+    from export.onnx_export import bench_inference
+
+    r = bench_inference(args.model, args.checkpoint, args.iters)
+    print(f"K = {r['candidates']}, batch 1, one thread")
+    print(f"onnxruntime: p50 {r['onnx_p50_us']:.1f} us, p99 {r['onnx_p99_us']:.1f} us per action")
+    print(f"torch eager: p50 {r['torch_p50_us']:.1f} us, p99 {r['torch_p99_us']:.1f} us per action")
+    print(f"speedup {r['speedup']:.1f}x")
+    print(json.dumps(r))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dmgdp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -116,6 +128,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
     p.set_defaults(func=_bench_train_step)
+    p = bsub.add_parser("inference", help="per-action latency of an exported model vs torch eager")
+    p.add_argument("--model", required=True)
+    p.add_argument("--checkpoint", help="default: the checkpoint the model was exported from")
+    p.add_argument("--iters", type=int, default=2000)
+    p.set_defaults(func=_bench_inference)
     return parser
 
 

@@ -42,6 +42,7 @@ META_ENV_ID = "dmgdp.env_id"
 META_TRAINING_STEPS = "dmgdp.training_steps"
 META_EVAL_SCORE = "dmgdp.eval_normalized_score"
 META_CHECKPOINT_SHA256 = "dmgdp.checkpoint_sha256"
+META_CHECKPOINT_PATH = "dmgdp.checkpoint_path"  # where it was exported from (benchmarks compare with it)
 META_CONFIG = "dmgdp.config"
 META_OOD_QUANTILES = "dmgdp.ood_quantiles"  # JSON {"q01": .., "q05": .., "q50": ..} of D over the training pairs
 META_OOD_THRESHOLD = "dmgdp.ood_threshold"  # default alarm threshold: the 1 % quantile

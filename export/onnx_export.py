@@ -230,6 +230,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
         C.META_ENV_ID: info.get("env_id") or "", C.META_TRAINING_STEPS: str(payload["step"]),
         C.META_EVAL_SCORE: str(eval_summary.get("normalized_score_mean", "")),
         C.META_CHECKPOINT_SHA256: hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
+        C.META_CHECKPOINT_PATH: str(Path(checkpoint).resolve()),
         C.META_CONFIG: json.dumps(payload["config"]),
     }
     if quantiles:
@@ -261,3 +262,42 @@ def verify_model(model_bytes: bytes, agent, normalizer, info, candidates: int, s
     got = session.run(None, {C.OBSERVATION: obs, C.NOISE: noise, C.PREV_OBSERVATION: prev, C.PREV_ACTION: prev_act})
     want = torch_reference(agent, normalizer, info["action_low"], info["action_high"], obs, noise, prev, prev_act)
     return float(np.abs(got[0] - want[0]).max())
+
+
+def bench_inference(model: str | Path, checkpoint: str | Path | None = None, iters: int = 2000,
+                    warmup: int = 200) -> dict:
+    """Per-action latency at batch 1, one thread: the ONNX runtime and the same checkpoint in torch eager."""
+    import time
+
+    from .runtime import PolicyRuntime
+
+    torch.set_num_threads(1)
+    runtime = PolicyRuntime(model, seed=0, threads=1)
+    checkpoint = checkpoint or runtime.metadata.get(C.META_CHECKPOINT_PATH)
+    if not checkpoint or not Path(checkpoint).is_file():
+        raise ExportError(f"no checkpoint for {model}: pass --checkpoint (the exported path {checkpoint!r} is gone)")
+    agent, payload = agent_from_checkpoint(checkpoint)
+    agent.eval()
+    norm, info = Normalizer.from_dict(payload["normalizer"]), payload["dataset"]
+    obs = norm.obs_mean[None].astype(np.float32)
+    act = np.zeros((1, runtime.act_dim), np.float32)
+    noise = np.random.default_rng(0).standard_normal((1, runtime.candidates, runtime.n_timesteps + 1,
+                                                       runtime.act_dim)).astype(np.float32)
+
+    def timed(fn, n):
+        for _ in range(warmup):
+            fn()
+        samples = np.empty(n)
+        for j in range(n):
+            start = time.perf_counter()
+            fn()
+            samples[j] = time.perf_counter() - start
+        return samples * 1e6
+
+    onnx_us = timed(lambda: runtime.act(obs[0]), iters)
+    torch_us = timed(lambda: torch_reference(agent, norm, info["action_low"], info["action_high"], obs, noise,
+                                             obs, act), max(iters // 10, 50))
+    return {"candidates": runtime.candidates, "onnx_p50_us": float(np.percentile(onnx_us, 50)),
+            "onnx_p99_us": float(np.percentile(onnx_us, 99)), "torch_p50_us": float(np.percentile(torch_us, 50)),
+            "torch_p99_us": float(np.percentile(torch_us, 99)),
+            "speedup": float(np.percentile(torch_us, 50) / np.percentile(onnx_us, 50))}

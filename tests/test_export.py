@@ -99,3 +99,12 @@ def test_export_cli_verifies(checkpoint, tmp_path):
     assert json.loads(proc.stdout.strip().splitlines()[-1])["max_abs_action_diff"] <= 1e-5
     bad = run_cli("export", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.onnx"), check=False)
     assert bad.returncode == 2 and "missing.pt" in bad.stderr
+
+
+def test_bench_inference_prints_json_last(checkpoint, tmp_path):
+    model = tmp_path / "b.onnx"
+    export_checkpoint(checkpoint, model, candidates=2)
+    proc = run_cli("bench", "inference", "--model", str(model), "--iters", "50")
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert {"onnx_p50_us", "onnx_p99_us", "torch_p50_us", "speedup"} <= set(result)
+    assert result["onnx_p50_us"] > 0 and result["candidates"] == 2
