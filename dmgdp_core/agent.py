@@ -65,13 +65,13 @@ class Agent(nn.Module):
                 fake, fake_next = self.actor.sample(batch.obs), self.actor.sample(batch.next_obs)
             metrics.update(self._update_discriminator(batch, fake.detach(), fake_next.detach()))
 
-        metrics.update(self._update_critic(batch))
+        critic_metrics, q_data = self._update_critic(batch)
+        metrics.update(critic_metrics)
 
         if update_actor:
             if fake is None:
                 fake = self.actor.sample(batch.obs)
-            metrics.update(self._update_actor(batch, fake, fake_next, metrics.pop("_q_data")))
-        metrics.pop("_q_data", None)
+            metrics.update(self._update_actor(batch, fake, fake_next, q_data))
 
         self._update_targets()
         for scheduler in self.schedulers:
@@ -92,8 +92,9 @@ class Agent(nn.Module):
         return {"losses/disc_loss": loss.detach(), "disc/d_real": losses.masked_mean(d_real, b.mask).detach(),
                 "disc/d_fake": losses.masked_mean(d_fake, b.mask).detach()}
 
-    def _update_critic(self, b: Batch) -> dict[str, torch.Tensor]:
-        """Eq. 16 with a' from the target (EMA) actor; optional max-Q backup over sampled a'."""
+    def _update_critic(self, b: Batch) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Eq. 16 with a' from the target (EMA) actor; optional max-Q backup over sampled a'.
+        Also returns Q_1(s, a), taken before the critic step, for alpha in Eq. 17."""
         cfg = self.config
         with torch.no_grad():
             if cfg.max_q_backup:
@@ -108,12 +109,11 @@ class Agent(nn.Module):
         loss = losses.critic_loss(q1, q2, target)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
-        metrics = {"losses/critic_loss": loss.detach(), "q/q_data": q1.mean().detach(),
-                   "_q_data": q1.detach()}  # Q(s, a) for alpha (Eq. 17); taken before the critic step
+        metrics = {"losses/critic_loss": loss.detach(), "q/q_data": q1.mean().detach()}
         if cfg.grad_clip > 0:
             metrics["grad/critic_norm"] = nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip, foreach=True)
         self.critic_opt.step()
-        return metrics
+        return metrics, q1.detach()
 
     def _update_actor(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor | None,
                       q_data: torch.Tensor) -> dict[str, torch.Tensor]:
