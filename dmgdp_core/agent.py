@@ -62,7 +62,8 @@ class Agent(nn.Module):
         fake = fake_next = None
         if spec.use_discriminator:
             with torch.set_grad_enabled(update_actor):
-                fake, fake_next = self.actor.sample(batch.obs), self.actor.sample(batch.next_obs)
+                # One chain over [s; s'] (rows are independent, so this equals two chains of B).
+                fake, fake_next = self.actor.sample(torch.cat([batch.obs, batch.next_obs])).chunk(2)
             metrics.update(self._update_discriminator(batch, fake.detach(), fake_next.detach()))
 
         critic_metrics, q_data = self._update_critic(batch)
@@ -129,11 +130,13 @@ class Agent(nn.Module):
                 with torch.no_grad():
                     d_real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)
                 weight = losses.confidence_weight(d_fake, d_real, b.mask, cfg.d_min, cfg.confidence_max)  # Eq. 14
-        q_pi = self.critic(b.obs, fake)[0] if spec.use_q else None
+        q_pi = self.critic.q1_value(b.obs, fake) if spec.use_q else None  # Q_1 only, as in Diffusion-QL
         loss, terms = losses.actor_loss(q_pi, q_data, score, weight, bc, cfg.lam, cfg.score_weight, b.mask,
                                         use_q=spec.use_q)
-        self.actor_opt.zero_grad(set_to_none=True)
-        loss.backward()
+        # Gradients for the actor only: the critic's and D's weight gradients of this loss are never used.
+        params = list(self.actor.parameters())
+        for p, g in zip(params, torch.autograd.grad(loss, params, allow_unused=True)):
+            p.grad = g
         metrics = {"losses/actor_loss": loss.detach(), "losses/bc_loss_unweighted": bc.mean().detach(),
                    "disc/confidence": weight.mean()}
         metrics.update({f"losses/{k}": v.detach() for k, v in terms.items()})

@@ -5,7 +5,47 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+
+class _MishFunction(torch.autograd.Function):
+    """mish(x) = x tanh(softplus(x)), written with exp and in-place arithmetic.
+
+    aten::mish and its backward were about 40 % of a training step on this CPU (300 us per
+    256 x 256 call, slower than the matmul before it); this form costs about a quarter of that.
+    With n = e^x (e^x + 2): tanh(softplus(x)) = n / (n + 2), and
+    mish'(x) = tanh(softplus(x)) + x sigmoid(x) (1 - tanh(softplus(x))^2).
+    Only once differentiable: no second derivative goes through a Mish (the gradient penalty
+    differentiates the discriminator, which has none).
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        e = x.clamp(max=20.0).exp_()  # for x > 20, tanh(softplus(x)) is 1.0 in float32
+        n = e.mul_(e + 2.0)
+        tanh_softplus = n.div_(n + 2.0)
+        ctx.save_for_backward(x, tanh_softplus)
+        return x * tanh_softplus
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        x, tsp = ctx.saved_tensors
+        x_sigmoid = torch.sigmoid(x).mul_(x)
+        slope = torch.addcmul(torch.ones_like(tsp), tsp, tsp, value=-1.0).mul_(x_sigmoid).add_(tsp)
+        return slope.mul_(grad)
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    return _MishFunction.apply(x)
+
+
+class Mish(nn.Module):
+    """Drop-in for nn.Mish (no parameters, so checkpoints are unchanged) with the faster kernel above."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return mish(x)
 
 
 def mlp(in_dim: int, hidden: int, out_dim: int, layers: int = 3) -> nn.Sequential:
@@ -13,7 +53,7 @@ def mlp(in_dim: int, hidden: int, out_dim: int, layers: int = 3) -> nn.Sequentia
     mods: list[nn.Module] = []
     width = in_dim
     for _ in range(layers):
-        mods += [nn.Linear(width, hidden), nn.Mish()]
+        mods += [nn.Linear(width, hidden), Mish()]
         width = hidden
     mods.append(nn.Linear(width, out_dim))
     return nn.Sequential(*mods)
@@ -34,17 +74,41 @@ class SinusoidalEmbedding(nn.Module):
 
 
 class Denoiser(nn.Module):
-    """eps_theta(a^i, s, i): time embedding 16 -> 32 -> Mish -> 16; [a^i, t_emb, s] -> 3 x 256 Mish -> A."""
+    """eps_theta(a^i, s, i): time embedding 16 -> 32 -> Mish -> 16; [a^i, t_emb, s] -> 3 x 256 Mish -> A.
+
+    The first layer W [a; t; s] + b is evaluated as W_a a + (W_t t + W_s s + b): along a reverse
+    chain the state term is the same at every step and the time term is one row per step, so
+    `sample` computes them once (`state_term`, `time_terms`) and each step only multiplies W_a a.
+    """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, t_dim: int = 16):
         super().__init__()
-        self.time_mlp = nn.Sequential(SinusoidalEmbedding(t_dim), nn.Linear(t_dim, 2 * t_dim), nn.Mish(),
+        self.act_dim, self.t_dim = act_dim, t_dim
+        self.time_mlp = nn.Sequential(SinusoidalEmbedding(t_dim), nn.Linear(t_dim, 2 * t_dim), Mish(),
                                       nn.Linear(2 * t_dim, t_dim))
         self.body = mlp(act_dim + t_dim + obs_dim, hidden, act_dim)
 
+    def _first_layer_blocks(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        w = self.body[0].weight
+        a, t = self.act_dim, self.t_dim
+        return w[:, :a], w[:, a:a + t], w[:, a + t:]
+
+    def state_term(self, state: torch.Tensor) -> torch.Tensor:
+        """W_s s + b, [B, S] -> [B, H]."""
+        return F.linear(state, self._first_layer_blocks()[2], self.body[0].bias)
+
+    def time_terms(self, steps: torch.Tensor) -> torch.Tensor:
+        """W_t t_emb(i) for each step index, [M] -> [M, H]."""
+        return F.linear(self.time_mlp(steps), self._first_layer_blocks()[1])
+
+    def forward_terms(self, a_i: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """a_i: [B, A]; cond = time term + state term, [B, H] or broadcastable -> predicted noise [B, A]."""
+        hidden = torch.addmm(cond, a_i, self._first_layer_blocks()[0].t())
+        return self.body[2:](mish(hidden))
+
     def forward(self, a_i: torch.Tensor, i: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """a_i: [B, A], i: [B] (step index 1..N), state: [B, S] -> predicted noise [B, A]."""
-        return self.body(torch.cat([a_i, self.time_mlp(i), state], dim=-1))
+        return self.forward_terms(a_i, self.time_terms(i) + self.state_term(state))
 
 
 class TwinCritic(nn.Module):
@@ -59,6 +123,10 @@ class TwinCritic(nn.Module):
         """[B, S], [B, A] -> ([B], [B])."""
         x = torch.cat([state, action], dim=-1)
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+    def q1_value(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q_1 alone, [B]: the actor's objective needs only the first critic."""
+        return self.q1(torch.cat([state, action], dim=-1)).squeeze(-1)
 
     def q_min(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return torch.minimum(*self(state, action))

@@ -38,10 +38,14 @@ class DiffusionPolicy(nn.Module):
         """Reverse chain, Eq. 10. state: [B, S]; noise: [B, N + 1, A] or None -> action [B, A] in [-1, 1]."""
         if noise is None:
             noise = torch.randn(self.noise_shape(state.shape[0]), device=state.device)
+        n = self.n_timesteps
+        # The state's and each step's share of the first layer, computed once for the whole chain.
+        state_term = self.denoiser.state_term(state)
+        time_terms = self.denoiser.time_terms(torch.arange(1, n + 1, device=state.device))
         a = noise[:, 0]
-        for k, i in enumerate(range(self.n_timesteps, 0, -1), start=1):
-            steps = torch.full((state.shape[0],), i, device=state.device, dtype=torch.long)
-            a = self.schedule.reverse_step(a, self.denoiser(a, steps, state), i, noise[:, k])
+        for k, i in enumerate(range(n, 0, -1), start=1):
+            eps = self.denoiser.forward_terms(a, state_term + time_terms[i - 1])
+            a = self.schedule.reverse_step(a, eps, i, noise[:, k])
         return a.clamp(-1.0, 1.0)
 
     def bc_loss(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -49,7 +53,9 @@ class DiffusionPolicy(nn.Module):
         i = torch.randint(1, self.n_timesteps + 1, (state.shape[0],), device=state.device)
         eps = torch.randn_like(action)
         a_i = self.schedule.q_sample(action, i, eps)
-        return (eps - self.denoiser(a_i, i, state)).pow(2).mean(dim=-1)
+        time_terms = self.denoiser.time_terms(torch.arange(1, self.n_timesteps + 1, device=state.device))
+        cond = time_terms[i - 1] + self.denoiser.state_term(state)
+        return (eps - self.denoiser.forward_terms(a_i, cond)).pow(2).mean(dim=-1)
 
 
 class VAEPolicy(nn.Module):

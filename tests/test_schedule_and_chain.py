@@ -30,14 +30,22 @@ def test_schedule_coefficients_and_forward_process():
 
 
 class OracleDenoiser(torch.nn.Module):
-    """The exact noise predictor for a point-mass action distribution at `target`."""
+    """The exact noise predictor for a point-mass action distribution at `target`.
+
+    It speaks the denoiser's chain interface; its conditioning carries only the step index i."""
 
     def __init__(self, schedule, target):
         super().__init__()
         self.schedule, self.target = schedule, target
 
-    def forward(self, a_i, i, state):
-        abar = self.schedule.alphas_cumprod[i - 1, None]
+    def state_term(self, state):
+        return torch.zeros(state.shape[0], 1)
+
+    def time_terms(self, steps):
+        return steps.float()[:, None]
+
+    def forward_terms(self, a_i, cond):
+        abar = self.schedule.alphas_cumprod[cond[:, 0].long() - 1, None]
         return (a_i - abar.sqrt() * self.target) / (1 - abar).sqrt()
 
 

@@ -1,0 +1,57 @@
+"""The optimised gradient step computes the same thing as the plain one (issue 6: guard the math).
+
+Tolerance: losses and parameters agree to 1e-4 (absolute and relative) after 12 steps. The two
+paths differ only by float32 rounding (the split first layer, the exp-form Mish, the chain over
+[s; s'] as one batch), which Adam's normalised updates keep at the 1e-6 level per step.
+"""
+
+import copy
+
+import pytest
+import torch
+
+from dmgdp_core.agent import Agent
+from dmgdp_core.bench import synthetic_transitions
+from dmgdp_core.config import TrainConfig
+from dmgdp_core.data import Normalizer, ReplayBuffer
+from dmgdp_core.networks import mish
+from tests.reference_update import reference_update
+
+STEPS = 12
+
+
+@pytest.mark.filterwarnings("ignore:Seems like `optimizer.step()`")
+@pytest.mark.parametrize("algo", ["dmgdp", "dql", "dmgdp-noconf"])
+def test_fast_update_matches_the_plain_reference(algo):
+    torch.manual_seed(0)
+    config = TrainConfig(algo=algo, steps=100, hidden_dim=64, disc_hidden=(64, 48), ema_start=4, ema_every=2)
+    transitions = synthetic_transitions(17, 6, size=2000, episode_len=100)
+    buffer = ReplayBuffer(transitions, Normalizer.fit(transitions.observations))
+    fast = Agent(config, 17, 6)
+    plain = copy.deepcopy(fast)
+    gen = torch.Generator().manual_seed(1)
+    for step in range(STEPS):
+        batch = buffer.sample(64, gen)
+        torch.manual_seed(100 + step)
+        fast_metrics = fast.update(batch)
+        torch.manual_seed(100 + step)
+        plain_metrics = reference_update(plain, batch)
+        assert plain_metrics.keys() <= fast_metrics.keys()
+        for name, value in plain_metrics.items():
+            torch.testing.assert_close(fast_metrics[name], value, rtol=1e-4, atol=1e-4, msg=f"{name} at step {step}")
+    for (name, p_fast), p_plain in zip(fast.named_parameters(), plain.parameters()):
+        torch.testing.assert_close(p_fast, p_plain, rtol=1e-4, atol=1e-4, msg=name)
+    # the runs really moved: the check is not comparing two copies of the initial weights
+    assert fast.actor.denoiser.body[0].weight.sub(Agent(config, 17, 6).actor.denoiser.body[0].weight).abs().max() > 1e-3
+
+
+def test_fast_mish_matches_aten_in_value_and_gradient():
+    x = torch.cat([torch.linspace(-100, 100, 2001), torch.randn(1000) * 3]).requires_grad_(True)
+    y = mish(x)
+    (g,) = torch.autograd.grad(y.sum(), x)
+    x_ref = x.detach().clone().requires_grad_(True)
+    y_ref = torch.nn.functional.mish(x_ref)
+    (g_ref,) = torch.autograd.grad(y_ref.sum(), x_ref)
+    torch.testing.assert_close(y, y_ref, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(g, g_ref, rtol=1e-5, atol=1e-5)
+    assert torch.isfinite(y).all() and torch.isfinite(g).all()
