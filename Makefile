@@ -12,9 +12,12 @@ export OMP_NUM_THREADS ?= 1
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+# The ROS packages install as pip packages too (console scripts policy_node, sim_bridge); `compat` editable
+# mode puts their folders on sys.path, so `import dmgdp_ros` finds dmgdp_ros/dmgdp_ros.
+$(STAMP): pyproject.toml dmgdp_ros/setup.py
 	test -x $(PYTHON) || python3 -m venv $(VENV)
-	$(PYTHON) -m pip install --quiet --disable-pip-version-check -e ".[train,dev]"
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check -e ".[train,ros,dev]"
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check --config-settings editable_mode=compat -e ./dmgdp_ros
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -105,6 +105,25 @@ class PolicyRuntime:
             raise ObservationError(f"{name} holds NaN or Inf values")
         return batch
 
+    def validate_observation(self, observation) -> np.ndarray:
+        """The observation as float32 [obs_dim] or [B, obs_dim]; ObservationError when it cannot be served."""
+        batch = self._as_batch("observation", observation, self.obs_dim)
+        return batch[0] if np.ndim(observation) == 1 else batch
+
+    def compatible_with(self, other: "PolicyRuntime") -> str | None:
+        """Why `other` cannot replace this model on the same robot (None when it can)."""
+        if (other.obs_dim, other.act_dim) != (self.obs_dim, self.act_dim):
+            return (f"obs/act dims {other.obs_dim}/{other.act_dim} differ from the serving model's "
+                    f"{self.obs_dim}/{self.act_dim}")
+        if not (np.allclose(other.action_low, self.action_low) and np.allclose(other.action_high, self.action_high)):
+            return (f"action bounds {other.action_low.tolist()}..{other.action_high.tolist()} differ from the "
+                    f"serving model's {self.action_low.tolist()}..{self.action_high.tolist()}")
+        return None
+
+    def reset(self) -> None:
+        """Forget the previous observation and action (a new episode, or a stream that went stale)."""
+        self._prev = None
+
     def act(self, observation, prev_observation=None, prev_action=None) -> PolicyOutput:
         """One action per observation. Without prev_*, the previous call's observation and action are used
         (the stream of a single robot); on the first call, the observation itself and the mid-range action."""

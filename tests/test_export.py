@@ -18,9 +18,9 @@ from export.onnx_export import ExportError, export_checkpoint, torch_reference
 from tests.conftest import run_cli
 
 
-def train_tiny(out, algo="dmgdp"):
-    t = synthetic_transitions(7, 3, size=3000, episode_len=100)
-    info = DatasetInfo("synthetic/tiny", None, None, 7, 3, [-2.0, -1.0, 0.0], [2.0, 1.0, 1.0], None, None,
+def train_tiny(out, algo="dmgdp", obs_dim=7):
+    t = synthetic_transitions(obs_dim, 3, size=3000, episode_len=100)
+    info = DatasetInfo("synthetic/tiny", None, None, obs_dim, 3, [-2.0, -1.0, 0.0], [2.0, 1.0, 1.0], None, None,
                        30, 3000, "0" * 64)
     cfg = TrainConfig(dataset="synthetic/tiny", algo=algo, steps=30, hidden_dim=32, disc_hidden=(32, 32),
                       batch_size=64, eval_every=0, log_every=10, checkpoint_every=30)

@@ -1,0 +1,49 @@
+"""Turning incoming messages into the model's observation vector (numpy only, no ROS state)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+OBSERVATION_TYPES = ("float64_multi_array", "joint_state")
+JOINT_STATE_FIELDS = ("position", "velocity", "effort")
+
+
+class MalformedObservation(ValueError):
+    """A message that cannot be read as an observation (wrong length, missing joints, ...)."""
+
+
+def from_multi_array(msg) -> np.ndarray:
+    return np.asarray(msg.data, dtype=np.float64)
+
+
+class JointStateReader:
+    """sensor_msgs/JointState -> [field_1 of joint_1..joint_n, field_2 of joint_1..joint_n, ...].
+
+    The joint order is the model's (the `joint_names` parameter), not the message's: drivers publish
+    joints in whatever order they like, so every message is reindexed by name."""
+
+    def __init__(self, joint_names: list[str], fields: list[str]):
+        if not joint_names:
+            raise ValueError("observation_type joint_state needs the joint_names parameter (the model's joint order)")
+        unknown = [f for f in fields if f not in JOINT_STATE_FIELDS]
+        if unknown or not fields:
+            raise ValueError(f"joint_state_fields must be a non-empty list of {JOINT_STATE_FIELDS}, got {fields}")
+        self.joint_names, self.fields = list(joint_names), list(fields)
+
+    @property
+    def size(self) -> int:
+        return len(self.joint_names) * len(self.fields)
+
+    def __call__(self, msg) -> np.ndarray:
+        index = {name: i for i, name in enumerate(msg.name)}
+        missing = [j for j in self.joint_names if j not in index]
+        if missing:
+            raise MalformedObservation(f"joint_state lacks joints {missing}")
+        rows = [index[j] for j in self.joint_names]
+        parts = []
+        for field in self.fields:
+            values = getattr(msg, field)
+            if len(values) != len(msg.name):
+                raise MalformedObservation(f"joint_state has {len(msg.name)} names but {len(values)} {field} values")
+            parts.append(np.asarray(values, dtype=np.float64)[rows])
+        return np.concatenate(parts)

@@ -1,0 +1,266 @@
+"""policy_node: serves an exported DMGDP policy on ROS 2 topics.
+
+    ros2 run dmgdp_ros policy_node --ros-args -p model_path:=policy.onnx        (ROS install)
+    policy_node --ros-args -p model_path:=policy.onnx                           (pip install)
+
+Observations (std_msgs/Float64MultiArray or sensor_msgs/JointState) in, actions
+(std_msgs/Float64MultiArray, what ros2_control's forward_command_controller takes) out.
+Nothing malformed, non-finite or stale reaches the action topic: bad observations are dropped and
+counted, a non-finite action is never published, and when observations stop for longer than
+`observation_timeout_s` the node publishes the safe action once and then stays silent.
+Only numpy and onnxruntime do the work here (through `export.runtime`): never torch.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, Header
+
+from export.runtime import ModelError, ObservationError, PolicyRuntime
+
+from .observations import OBSERVATION_TYPES, JointStateReader, MalformedObservation, from_multi_array
+
+MODES = ("event", "timer")
+TIMEOUT_ACTIONS = ("zero", "hold")
+RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
+LATENCY_WINDOW = 1000  # inferences kept for the p50 / p99 in diagnostics
+WARN_EVERY_S = 5.0  # throttle for repeated warnings
+
+# name: (default, type, description). Only model_path may change while the node runs.
+PARAMETERS = {
+    "model_path": ("", ParameterType.PARAMETER_STRING,
+                   "exported DMGDP policy (.onnx); set at runtime to swap models (checked for compatibility)"),
+    "observation_topic": ("observation", ParameterType.PARAMETER_STRING, "topic of the observations"),
+    "action_topic": ("action", ParameterType.PARAMETER_STRING,
+                     "topic of the actions (std_msgs/Float64MultiArray), e.g. /<controller>/commands"),
+    "observation_type": ("float64_multi_array", ParameterType.PARAMETER_STRING,
+                         "float64_multi_array, or joint_state (reordered by joint_names)"),
+    "joint_names": ([], ParameterType.PARAMETER_STRING_ARRAY,
+                    "joint_state only: the joints in the order the model expects"),
+    "joint_state_fields": (["position", "velocity"], ParameterType.PARAMETER_STRING_ARRAY,
+                           "joint_state only: which fields, concatenated in this order"),
+    "mode": ("event", ParameterType.PARAMETER_STRING,
+             "event: one action per observation; timer: act at rate_hz on the latest observation"),
+    "rate_hz": (50.0, ParameterType.PARAMETER_DOUBLE, "timer mode: actions per second"),
+    "qos_reliability": ("reliable", ParameterType.PARAMETER_STRING, "reliable or best_effort"),
+    "qos_depth": (1, ParameterType.PARAMETER_INTEGER, "history depth of the observation and action topics"),
+    "observation_timeout_s": (0.5, ParameterType.PARAMETER_DOUBLE,
+                              "after this long without a valid observation, publish the safe action once"),
+    "on_timeout": ("zero", ParameterType.PARAMETER_STRING,
+                   "safe action: zero (clipped into the action bounds) or hold (the last action)"),
+    "candidates": (0, ParameterType.PARAMETER_INTEGER,
+                   "actions sampled per observation; 0 takes the model's K, any other value must equal it"),
+    "seed": (0, ParameterType.PARAMETER_INTEGER, "seed of the diffusion noise"),
+    "threads": (1, ParameterType.PARAMETER_INTEGER, "onnxruntime intra-op threads"),
+    "diagnostics_period_s": (1.0, ParameterType.PARAMETER_DOUBLE, "period of /diagnostics"),
+}
+
+
+def _choice(name: str, value: str, choices) -> str:
+    if value not in choices:
+        raise ValueError(f"parameter {name} must be one of {list(choices)}, got {value!r}")
+    return value
+
+
+class PolicyNode(Node):
+    def __init__(self):
+        super().__init__("policy_node")
+        p = self._declare_parameters()
+        self.mode = _choice("mode", p["mode"], MODES)
+        self.on_timeout = _choice("on_timeout", p["on_timeout"], TIMEOUT_ACTIONS)
+        self.timeout_s = float(p["observation_timeout_s"])
+        self.seed, self.threads, self.candidates = int(p["seed"]), int(p["threads"]), int(p["candidates"])
+        if self.timeout_s <= 0 or p["rate_hz"] <= 0 or p["qos_depth"] < 1 or self.threads < 1:
+            raise ValueError("observation_timeout_s and rate_hz must be > 0, qos_depth and threads >= 1")
+        if not p["model_path"]:
+            raise ValueError("parameter model_path is required (an exported .onnx policy)")
+
+        self.runtime = self._load_model(p["model_path"])
+        self._read = self._make_reader(p)
+        self.counters: Counter[str] = Counter()
+        self._latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._latest: np.ndarray | None = None
+        self._last_obs_time = None
+        self._stale = False
+        self._last_action: np.ndarray | None = None
+        self._last_ood: float | None = None
+
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(p["qos_depth"]),
+                         reliability=RELIABILITY[_choice("qos_reliability", p["qos_reliability"], RELIABILITY)])
+        self.action_pub = self.create_publisher(Float64MultiArray, p["action_topic"], qos)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
+        self.create_subscription(msg_type, p["observation_topic"], self._on_observation, qos)
+        if self.mode == "timer":
+            self.create_timer(1.0 / p["rate_hz"], self._on_timer)
+        self.create_timer(min(self.timeout_s / 5.0, 0.1), self._on_watchdog)
+        self.create_timer(float(p["diagnostics_period_s"]), self._on_diagnostics)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.get_logger().info(
+            f"serving {self.runtime.path} ({self.runtime.provenance['algo']}, obs {self.runtime.obs_dim}, "
+            f"act {self.runtime.act_dim}, K = {self.runtime.candidates}) in {self.mode} mode: "
+            f"{p['observation_topic']} -> {p['action_topic']}")
+
+    # ------------------------------------------------------------------ set-up
+    def _declare_parameters(self) -> dict:
+        values = {}
+        for name, (default, ptype, description) in PARAMETERS.items():
+            descriptor = ParameterDescriptor(type=ptype, description=description, read_only=name != "model_path")
+            # an empty list carries no type, so empty-list parameters are declared by type (unset means [])
+            initial = Parameter.Type.STRING_ARRAY if default == [] else default
+            values[name] = self.declare_parameter(name, initial, descriptor).value
+            if values[name] is None:
+                values[name] = default
+        return values
+
+    def _load_model(self, path: str) -> PolicyRuntime:
+        runtime = PolicyRuntime(path, seed=self.seed, threads=self.threads)
+        if self.candidates not in (0, runtime.candidates):
+            raise ModelError(f"model {path} samples K = {runtime.candidates} candidates per action, "
+                             f"the candidates parameter asks for {self.candidates}")
+        return runtime
+
+    def _make_reader(self, p: dict):
+        kind = _choice("observation_type", p["observation_type"], OBSERVATION_TYPES)
+        if kind == "float64_multi_array":
+            return from_multi_array
+        reader = JointStateReader(list(p["joint_names"]), list(p["joint_state_fields"]))
+        if reader.size != self.runtime.obs_dim:
+            raise ValueError(f"{len(reader.joint_names)} joints x {len(reader.fields)} fields = {reader.size} "
+                             f"values, the model observes {self.runtime.obs_dim}")
+        return reader
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_observation(self, msg) -> None:
+        self.counters["received"] += 1
+        try:
+            values = self._read(msg)
+            observation = self.runtime.validate_observation(values)
+        except (MalformedObservation, ObservationError) as exc:
+            reason = "dropped_nonfinite" if "NaN" in str(exc) else "dropped_malformed"
+            self.counters[reason] += 1
+            self.get_logger().warning(f"observation dropped ({self.counters[reason]} {reason} so far): {exc}",
+                                      throttle_duration_sec=WARN_EVERY_S)
+            return
+        self._latest, self._last_obs_time = observation, self.get_clock().now()
+        if self._stale:
+            self._stale = False
+            self.get_logger().info("observations resumed")
+        if self.mode == "event":
+            self._act(observation)
+
+    def _on_timer(self) -> None:
+        if self._latest is not None and not self._stale:
+            self._act(self._latest)
+
+    def _on_watchdog(self) -> None:
+        if self._stale or self._last_obs_time is None:
+            return
+        age_s = (self.get_clock().now() - self._last_obs_time).nanoseconds * 1e-9
+        if age_s > self.timeout_s:
+            self._stale = True
+            self.counters["timeouts"] += 1
+            self.runtime.reset()  # the next observation starts a new stream for the OOD pair
+            self._publish(self._safe_action())
+            self.get_logger().warning(f"no valid observation for {age_s:.2f} s: published the safe action "
+                                      f"({self.on_timeout}) once; silent until observations return")
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        for param in params:
+            if param.name != "model_path":
+                continue
+            try:
+                candidate = self._load_model(param.value)
+                reason = self.runtime.compatible_with(candidate)
+            except (ModelError, ValueError) as exc:
+                reason = str(exc)
+            if reason:
+                self.counters["reloads_refused"] += 1
+                self.get_logger().error(f"model {param.value} refused, still serving {self.runtime.path}: {reason}")
+                return SetParametersResult(successful=False, reason=reason)
+            self.runtime = candidate  # one reference swap: the next callback uses the new model
+            self.counters["reloads"] += 1
+            self.get_logger().info(f"now serving {candidate.path} ({candidate.provenance})")
+        return SetParametersResult(successful=True)
+
+    def _on_diagnostics(self) -> None:
+        level, message = DiagnosticStatus.OK, "serving"
+        if self._last_obs_time is None:
+            message = "waiting for observations"
+        threshold = self.runtime.ood_threshold
+        if threshold is not None and self._last_ood is not None and self._last_ood < threshold:
+            level, message = DiagnosticStatus.WARN, f"out of distribution: D = {self._last_ood:.3g} < {threshold:.3g}"
+        if self._stale:
+            level, message = DiagnosticStatus.WARN, f"no observation for more than {self.timeout_s} s"
+        latency = np.percentile(self._latency_us, [50, 99]) if self._latency_us else (float("nan"),) * 2
+        values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
+                  **{k: str(self.counters[k]) for k in ("received", "processed", "dropped_malformed",
+                                                        "dropped_nonfinite", "nonfinite_actions", "timeouts",
+                                                        "reloads", "reloads_refused")},
+                  "ood_score": "" if self._last_ood is None else f"{self._last_ood:.6g}",
+                  "ood_threshold": "" if threshold is None else f"{threshold:.6g}",
+                  "model_path": str(self.runtime.path), "mode": self.mode,
+                  **{f"model.{k}": v for k, v in self.runtime.provenance.items()}}
+        status = DiagnosticStatus(level=level, name=f"{self.get_name()}: policy", message=message,
+                                  hardware_id=self.runtime.provenance["checkpoint_sha256"][:16],
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        header = Header(stamp=self.get_clock().now().to_msg())
+        self.diagnostics_pub.publish(DiagnosticArray(header=header, status=[status]))
+
+    # ------------------------------------------------------------------ acting
+    def _act(self, observation: np.ndarray) -> None:
+        start = time.perf_counter()
+        out = self.runtime.act(observation)
+        self._latency_us.append((time.perf_counter() - start) * 1e6)
+        self._last_ood = float(out.ood_score)
+        if not np.isfinite(out.action).all():
+            self.counters["nonfinite_actions"] += 1
+            self.get_logger().error("the model returned a non-finite action: not published",
+                                    throttle_duration_sec=WARN_EVERY_S)
+            return
+        self._publish(out.action)
+        self.counters["processed"] += 1
+
+    def _safe_action(self) -> np.ndarray:
+        if self.on_timeout == "hold" and self._last_action is not None:
+            return self._last_action
+        return np.clip(np.zeros(self.runtime.act_dim), self.runtime.action_low, self.runtime.action_high)
+
+    def _publish(self, action: np.ndarray) -> None:
+        action = np.asarray(action, dtype=np.float64)
+        self._last_action = action
+        self.action_pub.publish(Float64MultiArray(data=action.tolist()))
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = PolicyNode()
+        except (ModelError, ValueError) as exc:
+            rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {exc}")
+            return 1
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass  # SIGINT / SIGTERM, also while starting: a clean stop
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
