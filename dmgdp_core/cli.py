@@ -78,6 +78,13 @@ def _bench_inference(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_ros(args: argparse.Namespace) -> int:
+    from dmgdp_ros.bench import bench_ros, print_bench_ros
+
+    print_bench_ros(bench_ros(args.model, args.requests, args.timer_hz, args.timer_cycles))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dmgdp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -133,6 +140,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="default: the checkpoint the model was exported from")
     p.add_argument("--iters", type=int, default=2000)
     p.set_defaults(func=_bench_inference)
+    p = bsub.add_parser("ros", help="policy node round trip over DDS vs an rclpy echo node; timer jitter")
+    p.add_argument("--model", required=True)
+    p.add_argument("--requests", type=int, default=2000)
+    p.add_argument("--timer-hz", type=float, default=500.0)
+    p.add_argument("--timer-cycles", type=int, default=10_000)
+    p.set_defaults(func=_bench_ros)
     return parser
 
 

@@ -12,6 +12,8 @@ Work that is the same in every step is done once, at export time or once per cal
 
 from __future__ import annotations
 
+import copy
+
 import hashlib
 import json
 from pathlib import Path
@@ -163,24 +165,27 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
 
 @torch.no_grad()
 def torch_reference(agent, normalizer: Normalizer, action_low, action_high, obs, noise, prev_obs, prev_act):
-    """The same computation in torch eager, from the same checkpoint: what `--verify` compares with."""
+    """The same computation in torch eager, from the same checkpoint, in the agent's dtype
+    (float32 as trained, or float64 for `--verify`)."""
+    dtype = next(agent.parameters()).dtype
+    as_t = lambda x: torch.as_tensor(np.asarray(x), dtype=dtype)  # noqa: E731
     low, high = np.asarray(action_low), np.asarray(action_high)
-    center, half = torch.tensor((high + low) / 2, dtype=torch.float32), torch.tensor((high - low) / 2, dtype=torch.float32)
-    mean, std = torch.from_numpy(normalizer.obs_mean), torch.from_numpy(normalizer.obs_std)
-    obs_n = (torch.as_tensor(obs) - mean) / std
+    center, half = as_t((high + low) / 2), as_t((high - low) / 2)
+    mean, std = as_t(normalizer.obs_mean), as_t(normalizer.obs_std)
+    obs_n = (as_t(obs) - mean) / std
     b, k, n1, a_dim = noise.shape
     obs_k = obs_n.repeat_interleave(k, dim=0)
-    a = agent.actor.sample(obs_k, torch.as_tensor(noise).reshape(b * k, n1, a_dim))
+    a = agent.actor.sample(obs_k, as_t(noise).reshape(b * k, n1, a_dim))
     q = agent.critic_target.q_min(obs_k, a).view(b, k)
     idx = q.argmax(dim=1)
     a_sel = a.view(b, k, a_dim)[torch.arange(b), idx]
     q_sel = q[torch.arange(b), idx]
     if agent.discriminator is not None:
-        prev_n = (torch.as_tensor(prev_obs) - mean) / std
-        prev_a = (torch.as_tensor(prev_act) - center) / half
+        prev_n = (as_t(prev_obs) - mean) / std
+        prev_a = (as_t(prev_act) - center) / half
         ood = agent.discriminator(prev_n, prev_a, obs_n, a_sel)
     else:
-        ood = torch.ones(b)
+        ood = torch.ones(b, dtype=dtype)
     return (center + half * a_sel).numpy(), q_sel.numpy(), ood.numpy()
 
 
@@ -260,7 +265,10 @@ def verify_model(model_bytes: bytes, agent, normalizer, info, candidates: int, s
     noise = rng.standard_normal((samples, candidates, n + 1, act_dim)).astype(np.float32)
     session = ort.InferenceSession(model_bytes, providers=["CPUExecutionProvider"])
     got = session.run(None, {C.OBSERVATION: obs, C.NOISE: noise, C.PREV_OBSERVATION: prev, C.PREV_ACTION: prev_act})
-    want = torch_reference(agent, normalizer, info["action_low"], info["action_high"], obs, noise, prev, prev_act)
+    # The reference runs in float64: the figure is the exported model's own error, not the sum of two
+    # float32 roundings (which the 5-step chain amplifies to about 1e-5 on trained weights).
+    exact = copy.deepcopy(agent).double()
+    want = torch_reference(exact, normalizer, info["action_low"], info["action_high"], obs, noise, prev, prev_act)
     return float(np.abs(got[0] - want[0]).max())
 
 

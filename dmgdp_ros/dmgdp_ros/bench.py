@@ -1,0 +1,150 @@
+"""`dmgdp bench ros`: the policy node's round trip against a plain rclpy echo node, and its timer jitter.
+
+Every figure comes from one run on one machine: an echo node (subscribe, republish the same data)
+is the floor that DDS and rclpy set; the policy node adds validation, inference and publishing.
+Run as `python -m dmgdp_ros.bench echo` this module is that echo node.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray
+
+from export.runtime import PolicyRuntime
+
+QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def echo_main() -> int:
+    rclpy.init()
+    node = rclpy.create_node("echo_node")
+    pub = node.create_publisher(Float64MultiArray, "action", QOS)
+    node.create_subscription(Float64MultiArray, "observation", lambda msg: pub.publish(msg), QOS)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+class _Driver:
+    """Publishes an observation, waits for the answer, records the round trip."""
+
+    def __init__(self):
+        self.node = rclpy.create_node(f"bench_driver_{os.getpid()}")
+        self.pub = self.node.create_publisher(Float64MultiArray, "observation", QOS)
+        self.arrivals: list[float] = []
+        self.node.create_subscription(Float64MultiArray, "action",
+                                      lambda _: self.arrivals.append(time.perf_counter()), QOS)
+
+    def wait_for_peer(self, timeout: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not (self.pub.get_subscription_count() and self.node.count_publishers("action")):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the node under test did not appear on DDS")
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+
+    def round_trips(self, observation: np.ndarray, count: int, warmup: int = 100) -> np.ndarray:
+        msg = Float64MultiArray(data=[float(v) for v in observation])
+        rtts = []
+        for k in range(warmup + count):
+            before = len(self.arrivals)
+            start = time.perf_counter()
+            self.pub.publish(msg)
+            while len(self.arrivals) == before:
+                rclpy.spin_once(self.node, timeout_sec=1.0)
+                if time.perf_counter() - start > 5.0:
+                    raise RuntimeError(f"no answer to request {k} within 5 s")
+            if k >= warmup:
+                rtts.append((self.arrivals[-1] - start) * 1e6)
+        return np.asarray(rtts)
+
+    def listen(self, observation: np.ndarray, count: int) -> np.ndarray:
+        """Arrival times of `count` actions published by a timer-mode node fed one observation."""
+        self.arrivals.clear()
+        self.pub.publish(Float64MultiArray(data=[float(v) for v in observation]))
+        while len(self.arrivals) < count + 1:
+            rclpy.spin_once(self.node, timeout_sec=1.0)
+        return np.asarray(self.arrivals[1:count + 1])
+
+
+def _start(command: list[str], env: dict) -> subprocess.Popen:
+    return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def _percentiles(x: np.ndarray) -> tuple[float, float]:
+    p50, p99 = np.percentile(x, [50, 99])
+    return float(p50), float(p99)
+
+
+def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, timer_cycles: int = 10_000) -> dict:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               ROS_DOMAIN_ID=os.environ.get("DMGDP_BENCH_DOMAIN_ID", str(100 + os.getpid() % 100)))
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+    bin_dir = Path(sys.executable).parent
+    observation = np.zeros(PolicyRuntime(model).obs_dim)
+    node_cmd = [str(bin_dir / "policy_node"), "--ros-args", "-p", f"model_path:={model}"]
+    rclpy.init()
+    driver = _Driver()
+    result = {"model": str(model), "requests": count}
+    try:
+        for name, command in (("echo", [sys.executable, "-m", "dmgdp_ros.bench", "echo"]), ("rtt", node_cmd)):
+            proc = _start(command, env)
+            try:
+                driver.wait_for_peer()
+                result[f"{name}_p50_us"], result[f"{name}_p99_us"] = _percentiles(driver.round_trips(observation, count))
+            finally:
+                _stop(proc)
+            driver.arrivals.clear()
+        proc = _start(node_cmd + ["-p", "mode:=timer", "-p", f"rate_hz:={timer_hz}",
+                                  "-p", "observation_timeout_s:=3600.0"], env)
+        try:
+            driver.wait_for_peer()
+            periods = np.diff(driver.listen(observation, timer_cycles)) * 1e6
+        finally:
+            _stop(proc)
+        jitter = np.abs(periods - 1e6 / timer_hz)
+        result.update(timer_hz=timer_hz, timer_cycles=timer_cycles, timer_period_p50_us=float(np.median(periods)),
+                      timer_jitter_p99_us=float(np.percentile(jitter, 99)))
+    finally:
+        driver.node.destroy_node()
+        rclpy.try_shutdown()
+    result["rtt_over_echo_p50"] = result["rtt_p50_us"] / result["echo_p50_us"]
+    result["rtt_over_echo_p99"] = result["rtt_p99_us"] / result["echo_p99_us"]
+    return result
+
+
+def print_bench_ros(r: dict) -> None:
+    print(f"event-mode round trip over DDS ({r['requests']} requests, reliable, depth 1):")
+    print(f"  echo node    p50 {r['echo_p50_us']:8.0f} us   p99 {r['echo_p99_us']:8.0f} us")
+    print(f"  policy node  p50 {r['rtt_p50_us']:8.0f} us   p99 {r['rtt_p99_us']:8.0f} us   "
+          f"({r['rtt_over_echo_p50']:.2f}x / {r['rtt_over_echo_p99']:.2f}x the echo)")
+    print(f"timer mode at {r['timer_hz']:.0f} Hz, {r['timer_cycles']} cycles seen by a subscriber: "
+          f"period p50 {r['timer_period_p50_us']:.0f} us, |jitter| p99 {r['timer_jitter_p99_us']:.0f} us")
+    print(json.dumps(r))
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["echo"]:
+    raise SystemExit(echo_main())
