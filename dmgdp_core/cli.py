@@ -24,9 +24,12 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate_checkpoint
+    from .evaluate import evaluate_checkpoint, evaluate_model
 
-    result = evaluate_checkpoint(args.checkpoint, args.episodes, args.candidates, args.seed, args.env).summary()
+    if args.checkpoint.endswith(".onnx"):
+        result = evaluate_model(args.checkpoint, args.episodes, args.seed, args.env, args.max_episode_steps).summary()
+    else:
+        result = evaluate_checkpoint(args.checkpoint, args.episodes, args.candidates, args.seed, args.env).summary()
     score = result.get("normalized_score_mean")
     print(f"return {result['return_mean']:.1f} +- {result['return_std']:.1f} over {args.episodes} episodes"
           + (f", normalised score {score:.1f} +- {result['normalized_score_std']:.1f}" if score is not None else ""))
@@ -85,6 +88,26 @@ def _bench_ros(args: argparse.Namespace) -> int:
     return 0
 
 
+def _closed_loop(args: argparse.Namespace) -> int:
+    from sim_bridge.closed_loop import print_summary, run_closed_loop
+
+    result = run_closed_loop(args.model, args.env, args.episodes, args.mode, args.seed, args.max_episode_steps,
+                             args.action_timeout, args.log_dir, args.rate_hz)
+    summary = result.summary()
+    print_summary(summary)
+    if args.json:
+        print(json.dumps(summary))
+    return 0 if summary["ok"] else 1
+
+
+def _bench_closed_loop(args: argparse.Namespace) -> int:
+    from sim_bridge.closed_loop import bench_closed_loop, print_bench_closed_loop
+
+    result = bench_closed_loop(args.model, args.env, args.episodes, args.realtime_episodes, args.rate_hz)
+    print_bench_closed_loop(result)
+    return 0 if result["ok"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dmgdp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -103,8 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override any TrainConfig field, e.g. --set lam=2.0 (repeatable)")
     p.set_defaults(func=_train)
 
-    p = sub.add_parser("eval", help="evaluate a checkpoint in its Gymnasium environment")
-    p.add_argument("checkpoint")
+    p = sub.add_parser("eval", help="evaluate a checkpoint (torch) or an exported .onnx model (its runtime)")
+    p.add_argument("checkpoint", help="checkpoint.pt, or model.onnx (K and noise as exported; seeded by --seed)")
+    p.add_argument("--max-episode-steps", type=int, help="time limit (default: the training data's)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--candidates", type=int, default=50, help="K sampled actions, softmax over min-Q; 1: one sample")
     p.add_argument("--seed", type=int, default=100)
@@ -123,6 +147,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=1, help="K sampled actions, argmax over min-Q in the graph")
     p.add_argument("--verify", action="store_true", help="compare with torch first (max |diff| <= 1e-5)")
     p.set_defaults(func=_export)
+
+    p = sub.add_parser("closed-loop", help="policy node + MuJoCo bridge as two processes over ROS 2 topics")
+    p.add_argument("--model", required=True, help="exported .onnx policy")
+    p.add_argument("--env", help="Gymnasium env id (default: the model's)")
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--seed", type=int, default=0, help="policy noise seed; episode k resets with seed + k")
+    p.add_argument("--max-episode-steps", type=int, help="time limit (default: the training data's)")
+    p.add_argument("--action-timeout", type=float, default=5.0, help="lockstep: seconds before an episode fails")
+    p.add_argument("--log-dir", help="node logs and episodes.jsonl (default: a temporary folder)")
+    p.add_argument("--rate-hz", type=float, default=0.0, help="realtime: steps/s (default: the env's control rate)")
+    p.add_argument("--json", action="store_true", help="last line: the summary as one JSON object")
+    p.set_defaults(func=_closed_loop)
 
     bench = sub.add_parser("bench", help="benchmarks (last line: one JSON object)")
     bsub = bench.add_subparsers(dest="bench", required=True)
@@ -146,6 +183,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timer-hz", type=float, default=500.0)
     p.add_argument("--timer-cycles", type=int, default=10_000)
     p.set_defaults(func=_bench_ros)
+    p = bsub.add_parser("closed-loop", help="lockstep steps/s over topics vs in-process; realtime missed steps")
+    p.add_argument("--model", required=True)
+    p.add_argument("--env")
+    p.add_argument("--episodes", type=int, default=3, help="lockstep and in-process episodes")
+    p.add_argument("--realtime-episodes", type=int, default=10)
+    p.add_argument("--rate-hz", type=float, default=0.0, help="realtime rate (default: the env's control rate)")
+    p.set_defaults(func=_bench_closed_loop)
     return parser
 
 

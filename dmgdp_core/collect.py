@@ -8,7 +8,7 @@ from typing import Callable
 
 import numpy as np
 
-from .evaluate import reference_scores
+from .scores import reference_scores
 
 
 @contextmanager

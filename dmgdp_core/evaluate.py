@@ -2,52 +2,26 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from .data import Normalizer
-
-# D4RL random / expert returns (REFERENCE.md s. 3), used when a dataset's metadata has none.
-D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
-    "halfcheetah": (-280.178953, 12135.0),
-    "hopper": (-20.272305, 3234.3),
-    "walker2d": (1.629008, 4592.3),
-    "ant": (-325.6, 3879.7),
-    "antmaze": (0.0, 1.0),
-}
-
-
-def reference_scores(env_id: str | None, ref_min: float | None = None,
-                     ref_max: float | None = None) -> tuple[float, float] | None:
-    """Minari metadata ref scores when present, else the D4RL table entry for the env, else None."""
-    if ref_min is not None and ref_max is not None:
-        return float(ref_min), float(ref_max)
-    name = (env_id or "").lower().replace("_", "")
-    for key in sorted(D4RL_REF_SCORES, key=len, reverse=True):  # 'antmaze' before 'ant'
-        if key in name:
-            return D4RL_REF_SCORES[key]
-    return None
-
-
-def normalized_score(episode_return: float, ref: tuple[float, float] | None) -> float | None:
-    """100 * (R - random) / (expert - random)."""
-    if ref is None:
-        return None
-    low, high = ref
-    return 100.0 * (episode_return - low) / (high - low)
-
+from .scores import normalized_score, reference_scores
 
 @dataclass
 class EvalResult:
     returns: list[float]
     lengths: list[int]
     normalized: list[float] | None
+    seconds: float = 0.0  # wall time of the rollouts
 
     def summary(self) -> dict:
         out = {"return_mean": float(np.mean(self.returns)), "return_std": float(np.std(self.returns)),
-               "returns": self.returns, "lengths": self.lengths}
+               "returns": self.returns, "lengths": self.lengths,
+               "steps_per_s": sum(self.lengths) / self.seconds if self.seconds > 0 else None}
         if self.normalized is not None:
             out["normalized_score_mean"] = float(np.mean(self.normalized))
             out["normalized_score_std"] = float(np.std(self.normalized))
@@ -77,6 +51,7 @@ def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
 
     env = gym.make(env_id, max_episode_steps=max_episode_steps)
     returns, lengths = [], []
+    start = time.perf_counter()
     try:
         for k in range(episodes):
             obs, _ = env.reset(seed=seed + k)
@@ -91,7 +66,31 @@ def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
     finally:
         env.close()
     normalized = [normalized_score(r, ref) for r in returns] if ref else None
-    return EvalResult(returns, lengths, normalized)
+    return EvalResult(returns, lengths, normalized, time.perf_counter() - start)
+
+
+class OnnxPolicy:
+    """An exported model through the torch-free runtime: the very computation the ROS node serves."""
+
+    def __init__(self, runtime):
+        self.runtime = runtime
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.runtime.act(obs).action.astype(np.float64)
+
+
+def evaluate_model(path: str, episodes: int = 10, seed: int = 100, env_id: str | None = None,
+                   max_episode_steps: int | None = None) -> EvalResult:
+    """Episodes seed, seed + 1, ... with the runtime's noise seeded by `seed`: what `dmgdp closed-loop
+    --seed` does over topics, so both give the same returns."""
+    from export.runtime import PolicyRuntime
+
+    runtime = PolicyRuntime(path, seed=seed)
+    env_id = env_id or runtime.env_id
+    if not env_id:
+        raise ValueError(f"model {path} names no environment; pass --env")
+    return run_episodes(OnnxPolicy(runtime), env_id, episodes, seed, runtime.ref_scores,
+                        max_episode_steps or runtime.max_episode_steps)
 
 
 def evaluate_checkpoint(path: str, episodes: int = 10, candidates: int = 50, seed: int = 100,

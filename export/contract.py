@@ -44,6 +44,8 @@ META_EVAL_SCORE = "dmgdp.eval_normalized_score"
 META_CHECKPOINT_SHA256 = "dmgdp.checkpoint_sha256"
 META_CHECKPOINT_PATH = "dmgdp.checkpoint_path"  # where it was exported from (benchmarks compare with it)
 META_CONFIG = "dmgdp.config"
+META_MAX_EPISODE_STEPS = "dmgdp.max_episode_steps"  # the time limit the training data was recorded with
+META_REF_SCORES = "dmgdp.ref_scores"  # JSON [random, expert] returns for the normalised score
 META_OOD_QUANTILES = "dmgdp.ood_quantiles"  # JSON {"q01": .., "q05": .., "q50": ..} of D over the training pairs
 META_OOD_THRESHOLD = "dmgdp.ood_threshold"  # default alarm threshold: the 1 % quantile
 

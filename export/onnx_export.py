@@ -24,6 +24,7 @@ from torch import nn
 
 from dmgdp_core.checkpoint import agent_from_checkpoint, atomic_write
 from dmgdp_core.data import Normalizer
+from dmgdp_core.scores import reference_scores
 
 from . import contract as C
 
@@ -237,6 +238,9 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
         C.META_CHECKPOINT_SHA256: hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
         C.META_CHECKPOINT_PATH: str(Path(checkpoint).resolve()),
         C.META_CONFIG: json.dumps(payload["config"]),
+        C.META_MAX_EPISODE_STEPS: str(info.get("max_episode_steps") or ""),
+        C.META_REF_SCORES: json.dumps(reference_scores(info.get("env_id"), info.get("ref_min_score"),
+                                                       info.get("ref_max_score"))),
     }
     if quantiles:
         meta[C.META_OOD_QUANTILES] = json.dumps(quantiles)

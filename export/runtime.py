@@ -76,6 +76,11 @@ class PolicyRuntime:
         self.action_high = np.asarray(json.loads(self.metadata[C.META_ACTION_HIGH]), np.float32)
         threshold = self.metadata.get(C.META_OOD_THRESHOLD)
         self.ood_threshold = float(threshold) if threshold else None
+        self.env_id = self.metadata.get(C.META_ENV_ID) or None
+        steps = self.metadata.get(C.META_MAX_EPISODE_STEPS)
+        self.max_episode_steps = int(steps) if steps else None
+        ref = json.loads(self.metadata.get(C.META_REF_SCORES) or "null")
+        self.ref_scores = tuple(ref) if ref else None
 
     def _check_expected(self, obs_dim, act_dim, action_low, action_high) -> None:
         for name, want, have in (("obs_dim", obs_dim, self.obs_dim), ("act_dim", act_dim, self.act_dim)):

@@ -1,0 +1,32 @@
+"""D4RL-normalised scores. Torch-free: the simulation bridge imports this too."""
+
+from __future__ import annotations
+
+# D4RL random / expert returns (REFERENCE.md s. 3), used when a dataset's metadata has none.
+D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
+    "halfcheetah": (-280.178953, 12135.0),
+    "hopper": (-20.272305, 3234.3),
+    "walker2d": (1.629008, 4592.3),
+    "ant": (-325.6, 3879.7),
+    "antmaze": (0.0, 1.0),
+}
+
+
+def reference_scores(env_id: str | None, ref_min: float | None = None,
+                     ref_max: float | None = None) -> tuple[float, float] | None:
+    """Minari metadata ref scores when present, else the D4RL table entry for the env, else None."""
+    if ref_min is not None and ref_max is not None:
+        return float(ref_min), float(ref_max)
+    name = (env_id or "").lower().replace("_", "")
+    for key in sorted(D4RL_REF_SCORES, key=len, reverse=True):  # 'antmaze' before 'ant'
+        if key in name:
+            return D4RL_REF_SCORES[key]
+    return None
+
+
+def normalized_score(episode_return: float, ref: tuple[float, float] | None) -> float | None:
+    """100 * (R - random) / (expert - random)."""
+    if ref is None:
+        return None
+    low, high = ref
+    return 100.0 * (episode_return - low) / (high - low)

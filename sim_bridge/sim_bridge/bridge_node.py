@@ -1,0 +1,241 @@
+"""sim_bridge: a Gymnasium MuJoCo environment standing in for the robot, over ROS 2 topics.
+
+    sim_bridge --ros-args -p env_id:=Hopper-v5 -p mode:=lockstep -p episodes:=10
+
+It publishes each observation (std_msgs/Float64MultiArray) and applies the actions it receives.
+  lockstep:  publish observation k, wait for its action, step. Deterministic for a seed; an action
+             that does not come within `action_timeout_s` ends the episode as a recorded failure.
+  realtime:  step at the environment's control rate with the latest action, count the steps that
+             had no fresh action (the previous one is applied again).
+Both publish /clock (sim time) so nodes can run with use_sim_time. A wrong-length or non-finite
+action is rejected, counted and never applied. Each episode's summary goes to `summary_topic`
+(std_msgs/String, JSON) and, if `summary_path` is set, to a JSON-lines file; the last line of that
+file is the run's summary. Exit code: 0 when every episode finished, 1 on a failure, 2 when stopped
+early by a signal.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray, String
+
+from dmgdp_core.scores import normalized_score, reference_scores
+
+MODES = ("lockstep", "realtime")
+RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
+WARN_EVERY_S = 5.0
+
+PARAMETERS = {
+    "env_id": ("Hopper-v5", "Gymnasium environment id (any MuJoCo env: Hopper-v5, HalfCheetah-v5, ...)"),
+    "mode": ("lockstep", "lockstep (wait for each action) or realtime (the env's control rate)"),
+    "episodes": (1, "episodes to run, then exit"),
+    "seed": (0, "episode k is reset with seed + k"),
+    "max_episode_steps": (0, "time limit; 0 keeps the environment's own"),
+    "observation_topic": ("observation", "where observations are published"),
+    "action_topic": ("action", "where actions (std_msgs/Float64MultiArray) are read"),
+    "summary_topic": ("episode_summary", "per-episode summaries (std_msgs/String, JSON)"),
+    "summary_path": ("", "also append the summaries to this JSON-lines file"),
+    "action_timeout_s": (5.0, "lockstep: an action later than this fails the episode"),
+    "discovery_timeout_s": (30.0, "how long to wait for the policy to appear on the topics"),
+    "realtime_rate_hz": (0.0, "realtime: steps per second; 0 takes the env's control rate (1 / dt)"),
+    "publish_clock": (True, "publish /clock with the simulation time"),
+    "qos_reliability": ("reliable", "reliable or best_effort"),
+    "qos_depth": (1, "history depth of the observation and action topics"),
+    "ref_scores": ([0.0], "[random, expert] returns for the normalised score; one value: the D4RL table"),
+}
+
+
+class EpisodeFailed(Exception):
+    """The policy did not answer in time: the episode ends here and is recorded as failed."""
+
+
+class BridgeNode(Node):
+    def __init__(self):
+        super().__init__("sim_bridge")
+        p = {name: self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=True)).value
+             for name, (default, text) in PARAMETERS.items()}
+        if p["mode"] not in MODES:
+            raise ValueError(f"parameter mode must be one of {list(MODES)}, got {p['mode']!r}")
+        if p["qos_reliability"] not in RELIABILITY:
+            raise ValueError(f"parameter qos_reliability must be one of {list(RELIABILITY)}")
+        self.p = p
+        self.env = self._make_env(p["env_id"], p["max_episode_steps"])
+        self.act_dim = int(np.prod(self.env.action_space.shape))
+        self.dt = float(self.env.unwrapped.dt)
+        ref = list(p["ref_scores"])
+        self.ref = tuple(ref) if len(ref) == 2 else reference_scores(p["env_id"])
+
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(p["qos_depth"]),
+                         reliability=RELIABILITY[p["qos_reliability"]])
+        self.obs_pub = self.create_publisher(Float64MultiArray, p["observation_topic"], qos)
+        self.create_subscription(Float64MultiArray, p["action_topic"], self._on_action, qos)
+        self.summary_pub = self.create_publisher(String, p["summary_topic"], 10)
+        self.clock_pub = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
+        self.summary_file = open(p["summary_path"], "a") if p["summary_path"] else None
+
+        self._fresh: np.ndarray | None = None  # the valid action received since the last observation
+        self._fresh_at = 0.0
+        self.rejected = 0
+        self.rtts_us: list[float] = []
+        self.sim_time = 0.0
+
+    @staticmethod
+    def _make_env(env_id: str, max_episode_steps: int):
+        import gymnasium as gym
+
+        return gym.make(env_id, max_episode_steps=max_episode_steps or None)
+
+    # ------------------------------------------------------------------ topics
+    def _on_action(self, msg: Float64MultiArray) -> None:
+        action = np.asarray(msg.data, dtype=np.float64)
+        if action.shape != (self.act_dim,) or not np.isfinite(action).all():
+            self.rejected += 1
+            self.get_logger().warning(f"action rejected ({self.rejected} so far): need {self.act_dim} finite "
+                                      f"values, got {action.tolist()[:8]}", throttle_duration_sec=WARN_EVERY_S)
+            return
+        self._fresh, self._fresh_at = action, time.perf_counter()
+
+    def _publish_observation(self, obs: np.ndarray) -> float:
+        self._fresh = None  # anything older (a late answer, a watchdog's safe action) is not this step's
+        sent = time.perf_counter()
+        self.obs_pub.publish(Float64MultiArray(data=np.asarray(obs, dtype=np.float64).tolist()))
+        return sent
+
+    def _publish_clock(self) -> None:
+        if self.clock_pub is not None:
+            sec = int(self.sim_time)
+            self.clock_pub.publish(Clock(clock=Time(sec=sec, nanosec=int((self.sim_time - sec) * 1e9))))
+
+    def _take_fresh(self, sent: float) -> np.ndarray | None:
+        action, self._fresh = self._fresh, None
+        if action is not None:
+            self.rtts_us.append((self._fresh_at - sent) * 1e6)
+        return action
+
+    def _spin_until(self, deadline: float, stop_on_action: bool) -> None:
+        while (remaining := deadline - time.perf_counter()) > 0:
+            if stop_on_action and self._fresh is not None:
+                return
+            rclpy.spin_once(self, timeout_sec=min(remaining, 0.05))
+
+    def wait_for_policy(self) -> None:
+        deadline = time.monotonic() + self.p["discovery_timeout_s"]
+        while not (self.obs_pub.get_subscription_count() and self.count_publishers(self.p["action_topic"])):
+            if time.monotonic() > deadline:
+                raise EpisodeFailed(f"no policy on {self.p['observation_topic']} -> {self.p['action_topic']} "
+                                    f"after {self.p['discovery_timeout_s']} s")
+            rclpy.spin_once(self, timeout_sec=0.05)
+
+    # ------------------------------------------------------------------ episodes
+    def run_episode(self, episode: int) -> dict:
+        seed = self.p["seed"] + episode
+        obs, _ = self.env.reset(seed=seed)
+        total, steps, missed, rejected_before = 0.0, 0, 0, self.rejected
+        terminated = truncated = False
+        failure = None
+        started = time.perf_counter()
+        action = np.zeros(self.act_dim)  # realtime: applied until the first answer arrives
+        period = 1.0 / self.p["realtime_rate_hz"] if self.p["realtime_rate_hz"] > 0 else self.dt
+        next_tick = time.perf_counter() + period
+        while not (terminated or truncated):
+            sent = self._publish_observation(obs)
+            if self.p["mode"] == "lockstep":
+                self._spin_until(sent + self.p["action_timeout_s"], stop_on_action=True)
+                fresh = self._take_fresh(sent)
+                if fresh is None:
+                    failure = f"no valid action within {self.p['action_timeout_s']} s at step {steps}"
+                    break
+                action = fresh
+            else:
+                self._spin_until(next_tick, stop_on_action=False)
+                next_tick = max(next_tick + period, time.perf_counter())  # no catch-up bursts after a stall
+                fresh = self._take_fresh(sent)
+                if fresh is None:
+                    missed += 1
+                else:
+                    action = fresh
+            obs, reward, terminated, truncated, _ = self.env.step(action)
+            total += float(reward)
+            steps += 1
+            self.sim_time += self.dt
+            self._publish_clock()
+        score = normalized_score(total, self.ref)
+        return {"type": "episode", "episode": episode, "seed": seed, "return": total, "length": steps,
+                "normalized_score": score, "terminated": bool(terminated), "truncated": bool(truncated),
+                "failed": failure is not None, "reason": failure, "missed": missed,
+                "rejected": self.rejected - rejected_before, "wall_s": time.perf_counter() - started}
+
+    def run(self) -> bool:
+        """All episodes; True when none failed."""
+        episodes, steps, wall = [], 0, 0.0
+        failure = None
+        try:
+            self.wait_for_policy()
+        except EpisodeFailed as exc:
+            failure = str(exc)
+        for k in range(self.p["episodes"] if failure is None else 0):
+            summary = self.run_episode(k)
+            episodes.append(summary)
+            steps, wall = steps + summary["length"], wall + summary["wall_s"]
+            self._report(summary)
+            if summary["failed"]:
+                failure = summary["reason"]
+                break
+        rtts = np.asarray(self.rtts_us) if self.rtts_us else np.asarray([np.nan])
+        self._report({"type": "run", "env_id": self.p["env_id"], "mode": self.p["mode"],
+                      "episodes": len(episodes), "failed": failure is not None, "reason": failure,
+                      "steps": steps, "steps_per_s": steps / wall if wall > 0 else 0.0,
+                      "rtt_p50_us": float(np.percentile(rtts, 50)), "rtt_p99_us": float(np.percentile(rtts, 99)),
+                      "rejected": self.rejected, "missed": sum(e["missed"] for e in episodes)})
+        return failure is None
+
+    def _report(self, summary: dict) -> None:
+        line = json.dumps(summary)
+        self.summary_pub.publish(String(data=line))
+        if self.summary_file is not None:
+            self.summary_file.write(line + "\n")
+            self.summary_file.flush()
+        if summary["type"] == "episode":
+            status = f"FAILED ({summary['reason']})" if summary["failed"] else "done"
+            score = summary["normalized_score"]
+            self.get_logger().info(f"episode {summary['episode']} {status}: return {summary['return']:.1f}, "
+                                   f"length {summary['length']}" + (f", score {score:.1f}" if score is not None else "")
+                                   + f", missed {summary['missed']}, rejected {summary['rejected']}")
+
+    def close(self) -> None:
+        self.env.close()
+        if self.summary_file is not None:
+            self.summary_file.close()
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = BridgeNode()
+        except ValueError as exc:
+            rclpy.logging.get_logger("sim_bridge").fatal(f"cannot start: {exc}")
+            return 1
+        return 0 if node.run() else 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 2
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

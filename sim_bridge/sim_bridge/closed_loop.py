@@ -1,0 +1,184 @@
+"""`dmgdp closed-loop`: the policy node and the MuJoCo bridge as two processes, talking over DDS.
+
+The policy node runs exactly as it would on a robot (event mode, the model's noise seeded by
+--seed); the bridge resets episode k with seed + k. So in lockstep the returns equal those of
+`dmgdp eval MODEL.onnx --seed S` in one process: the transport adds nothing and loses nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+BIN = Path(sys.executable).parent
+
+
+class ClosedLoopError(RuntimeError):
+    """A process died, an episode failed, or the run was interrupted."""
+
+
+@dataclass
+class ClosedLoopResult:
+    episodes: list[dict]
+    run: dict
+    problems: list[str]
+
+    def summary(self) -> dict:
+        returns = [e["return"] for e in self.episodes]
+        scores = [e["normalized_score"] for e in self.episodes if e["normalized_score"] is not None]
+        return {"returns": returns, "lengths": [e["length"] for e in self.episodes],
+                "return_mean": float(np.mean(returns)) if returns else None,
+                "return_std": float(np.std(returns)) if returns else None,
+                "normalized_score_mean": float(np.mean(scores)) if scores else None,
+                "normalized_score_std": float(np.std(scores)) if scores else None,
+                **{k: self.run.get(k) for k in ("rtt_p50_us", "rtt_p99_us", "rejected", "missed", "steps_per_s",
+                                                "mode", "env_id")},
+                "ok": not self.problems, "problems": self.problems}
+
+
+def _domain_id() -> str:
+    return os.environ.get("DMGDP_ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, mode: str = "lockstep",
+                    seed: int = 0, max_episode_steps: int | None = None, action_timeout_s: float = 5.0,
+                    log_dir: str | Path | None = None, rate_hz: float = 0.0, echo=print) -> ClosedLoopResult:
+    from export.runtime import PolicyRuntime
+
+    runtime = PolicyRuntime(model)  # refuses a bad model here, before any process starts
+    env_id = env_id or runtime.env_id
+    if not env_id:
+        raise ValueError(f"model {model} names no environment; pass --env")
+    log_dir = Path(log_dir or tempfile.mkdtemp(prefix="dmgdp-closed-loop-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    summary_path = log_dir / "episodes.jsonl"
+    summary_path.unlink(missing_ok=True)
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=_domain_id(),
+               OMP_NUM_THREADS="1")
+    ref = list(runtime.ref_scores) if runtime.ref_scores else [0.0]
+    node_cmd = [str(BIN / "policy_node"), "--ros-args", "-p", f"model_path:={Path(model).resolve()}",
+                "-p", f"seed:={seed}", "-p", "qos_depth:=1",
+                # lockstep pauses between episodes must not look like a dead robot
+                "-p", f"observation_timeout_s:={max(2.0 * action_timeout_s, 1.0)}"]
+    bridge_cmd = [str(BIN / "sim_bridge"), "--ros-args", "-p", f"env_id:={env_id}", "-p", f"mode:={mode}",
+                  "-p", f"episodes:={episodes}", "-p", f"seed:={seed}",
+                  "-p", f"max_episode_steps:={max_episode_steps or runtime.max_episode_steps or 0}",
+                  "-p", f"summary_path:={summary_path}", "-p", f"action_timeout_s:={action_timeout_s}",
+                  "-p", f"realtime_rate_hz:={float(rate_hz)}",
+                  "-p", f"ref_scores:=[{','.join(str(float(v)) for v in ref)}]"]
+    echo(f"closed loop: {Path(model).name} on {env_id}, {episodes} episode(s), {mode}, seed {seed}, "
+         f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {log_dir}")
+    problems: list[str] = []
+    with open(log_dir / "policy_node.log", "w") as node_log, open(log_dir / "sim_bridge.log", "w") as bridge_log:
+        node = subprocess.Popen(node_cmd, env=env, stdout=node_log, stderr=subprocess.STDOUT)
+        bridge = subprocess.Popen(bridge_cmd, env=env, stdout=bridge_log, stderr=subprocess.STDOUT)
+        try:
+            problems += _supervise(node, bridge, summary_path, echo)
+        except KeyboardInterrupt:
+            problems.append("interrupted")
+        finally:
+            _stop(bridge)
+            _stop(node)
+    records = [json.loads(line) for line in summary_path.read_text().splitlines()] if summary_path.exists() else []
+    episodes_done = [r for r in records if r["type"] == "episode"]
+    run = next((r for r in records if r["type"] == "run"), {})
+    problems += [f"episode {e['episode']} failed: {e['reason']}" for e in episodes_done if e["failed"]]
+    if run.get("reason") and not episodes_done:
+        problems.append(run["reason"])
+    return ClosedLoopResult(episodes_done, run, problems)
+
+
+def _supervise(node: subprocess.Popen, bridge: subprocess.Popen, summary_path: Path, echo) -> list[str]:
+    """Wait for the bridge to finish; a policy node that dies first is a failure of the run."""
+    reported = 0
+    while True:
+        reported = _echo_new_episodes(summary_path, reported, echo)
+        if bridge.poll() is not None:
+            _echo_new_episodes(summary_path, reported, echo)
+            return [] if bridge.returncode == 0 else [f"sim_bridge exited with code {bridge.returncode}"]
+        if node.poll() is not None:
+            # give the bridge its action timeout to record the failed episode, then stop it
+            problems = [f"policy_node died (exit code {node.returncode})"]
+            try:
+                bridge.wait(30)
+            except subprocess.TimeoutExpired:
+                pass
+            _echo_new_episodes(summary_path, reported, echo)
+            return problems
+        time.sleep(0.1)
+
+
+def _echo_new_episodes(path: Path, reported: int, echo) -> int:
+    if not path.exists():
+        return reported
+    lines = path.read_text().splitlines()
+    for line in lines[reported:]:
+        record = json.loads(line)
+        if record["type"] == "episode":
+            score = record["normalized_score"]
+            echo(f"  episode {record['episode']}: return {record['return']:.1f}, length {record['length']}"
+                 + (f", normalised score {score:.1f}" if score is not None else "")
+                 + (f"  FAILED: {record['reason']}" if record["failed"] else ""))
+    return len(lines)
+
+
+def print_summary(s: dict, echo=print) -> None:
+    if s["returns"]:
+        score = s["normalized_score_mean"]
+        echo(f"return {s['return_mean']:.1f} +- {s['return_std']:.1f} over {len(s['returns'])} episode(s)"
+             + (f", normalised score {score:.1f} +- {s['normalized_score_std']:.1f}" if score is not None else ""))
+        echo(f"round trip p50 {s['rtt_p50_us']:.0f} us, p99 {s['rtt_p99_us']:.0f} us; "
+             f"{s['steps_per_s']:.0f} env steps/s; rejected {s['rejected']}, missed {s['missed']}")
+    for problem in s["problems"]:
+        echo(f"problem: {problem}")
+
+
+def bench_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, realtime_episodes: int = 10,
+                      rate_hz: float = 0.0, seed: int = 0) -> dict:
+    """Lockstep steps/s over topics next to the in-process runtime's, and the realtime missed-step rate."""
+    from dmgdp_core.evaluate import evaluate_model
+
+    quiet = lambda *_: None  # noqa: E731
+    in_process = evaluate_model(str(model), episodes, seed, env_id).summary()
+    lockstep = run_closed_loop(model, env_id, episodes, "lockstep", seed, echo=quiet).summary()
+    realtime = run_closed_loop(model, env_id, realtime_episodes, "realtime", seed, rate_hz=rate_hz,
+                               echo=quiet).summary()
+    steps = sum(realtime["lengths"])
+    return {"model": str(model), "env_id": lockstep["env_id"],
+            "in_process_steps_per_s": in_process["steps_per_s"], "lockstep_steps_per_s": lockstep["steps_per_s"],
+            "lockstep_over_in_process": lockstep["steps_per_s"] / in_process["steps_per_s"],
+            "lockstep_returns_equal": lockstep["returns"] == in_process["returns"],
+            "lockstep_rtt_p50_us": lockstep["rtt_p50_us"], "lockstep_rtt_p99_us": lockstep["rtt_p99_us"],
+            "realtime_rate_hz": rate_hz or None, "realtime_steps_per_s": realtime["steps_per_s"],
+            "realtime_steps": steps, "realtime_missed": realtime["missed"],
+            "realtime_missed_fraction": realtime["missed"] / steps if steps else None,
+            "ok": lockstep["ok"] and realtime["ok"]}
+
+
+def print_bench_closed_loop(r: dict, echo=print) -> None:
+    echo(f"{r['env_id']}: in-process runtime {r['in_process_steps_per_s']:.0f} steps/s, lockstep over topics "
+         f"{r['lockstep_steps_per_s']:.0f} steps/s ({r['lockstep_over_in_process']:.2f}x), returns equal: "
+         f"{r['lockstep_returns_equal']}; round trip p50 {r['lockstep_rtt_p50_us']:.0f} us, "
+         f"p99 {r['lockstep_rtt_p99_us']:.0f} us")
+    echo(f"realtime at {r['realtime_steps_per_s']:.1f} steps/s: {r['realtime_missed']} of {r['realtime_steps']} "
+         f"steps without a fresh action ({100 * (r['realtime_missed_fraction'] or 0):.3f} %)")
+    echo(json.dumps(r))

@@ -1,0 +1,152 @@
+"""Closed loop over real DDS with real MuJoCo: the policy node and the bridge as separate processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+from dmgdp_core.bench import synthetic_transitions  # noqa: E402
+from dmgdp_core.config import TrainConfig  # noqa: E402
+from dmgdp_core.data import DatasetInfo  # noqa: E402
+from dmgdp_core.train import Trainer  # noqa: E402
+from export.onnx_export import export_checkpoint  # noqa: E402
+from tests.conftest import ROOT, run_cli  # noqa: E402
+from tests.ros_helpers import ROS_ENV, NodeProcess, params, ros_environment, spin_until  # noqa: E402
+from tests.test_cli import SMALL  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def hopper_model(datasets_root, tmp_path_factory):
+    """A small dmgdp model trained on the recorded Hopper data (time limit 50 steps)."""
+    root = tmp_path_factory.mktemp("cl_hopper")
+    run_cli("train", "--dataset", "test/hopper/random-v0", "--steps", "40", "--out", str(root / "run"),
+            "--eval-every", "0", *SMALL, "--set", "checkpoint_every=40", env_root=datasets_root)
+    run_cli("export", str(root / "run" / "checkpoint.pt"), "--out", str(root / "hopper.onnx"), "--candidates", "2",
+            env_root=datasets_root)
+    return root / "hopper.onnx"
+
+
+@pytest.fixture(scope="module")
+def cheetah_model(tmp_path_factory):
+    """HalfCheetah-v5 shapes (it never terminates: long episodes to interrupt)."""
+    root = tmp_path_factory.mktemp("cl_cheetah")
+    t = synthetic_transitions(17, 6, size=3000, episode_len=100)
+    info = DatasetInfo("synthetic/cheetah", "HalfCheetah-v5", 1000, 17, 6, [-1.0] * 6, [1.0] * 6, None, None,
+                       30, 3000, "0" * 64)
+    cfg = TrainConfig(dataset="synthetic/cheetah", steps=20, hidden_dim=32, disc_hidden=(32, 32), batch_size=64,
+                      eval_every=0, checkpoint_every=20)
+    Trainer(cfg, root / "run", data=(t, info), progress=False).run()
+    export_checkpoint(root / "run" / "checkpoint.pt", root / "cheetah.onnx")
+    return root / "cheetah.onnx"
+
+
+def closed_loop(model, *args, log_dir):
+    proc = run_cli("closed-loop", "--model", str(model), "--json", "--log-dir", str(log_dir), *args, check=False,
+                   timeout=300)
+    return proc, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_lockstep_returns_equal_the_in_process_eval_of_the_same_model(hopper_model, tmp_path):
+    proc, summary = closed_loop(hopper_model, "--episodes", "3", "--seed", "7", log_dir=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert summary["ok"] and summary["rejected"] == 0 and summary["missed"] == 0
+    assert summary["rtt_p50_us"] > 0 and summary["steps_per_s"] > 0 and len(summary["returns"]) == 3
+    in_process = json.loads(run_cli("eval", str(hopper_model), "--episodes", "3", "--seed", "7").stdout
+                            .strip().splitlines()[-1])
+    np.testing.assert_allclose(summary["returns"], in_process["returns"], rtol=1e-12, atol=1e-12)
+    assert summary["lengths"] == in_process["lengths"]
+    assert summary["normalized_score_mean"] == pytest.approx(in_process["normalized_score_mean"])
+    episodes = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert [e["type"] for e in episodes] == ["episode"] * 3 + ["run"]
+    assert all(e["terminated"] or e["truncated"] for e in episodes[:3])
+
+
+def test_realtime_mode_paces_steps_and_counts_missed_actions(hopper_model, tmp_path):
+    proc, summary = closed_loop(hopper_model, "--episodes", "2", "--mode", "realtime", "--seed", "1",
+                                log_dir=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert summary["ok"] and summary["mode"] == "realtime" and summary["rejected"] == 0
+    assert 0 <= summary["missed"] <= sum(summary["lengths"])
+    # Hopper's control rate is 125 Hz: a paced loop cannot run faster than that (1.5x for rounding)
+    assert summary["steps_per_s"] < 1.5 * 125
+
+
+class FakePolicy:
+    """Answers every observation with a wrong-length action, a NaN action, then a valid one."""
+
+    def __init__(self, act_dim: int):
+        self.node = rclpy.create_node("fake_policy")
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub = self.node.create_publisher(Float64MultiArray, "action", qos)
+        self.node.create_subscription(Float64MultiArray, "observation", self._answer, qos)
+        self.act_dim = act_dim
+
+    def _answer(self, _msg) -> None:
+        self.pub.publish(Float64MultiArray(data=[0.0] * (self.act_dim + 1)))
+        self.pub.publish(Float64MultiArray(data=[float("nan")] * self.act_dim))
+        self.pub.publish(Float64MultiArray(data=[0.1] * self.act_dim))
+
+
+def test_the_bridge_rejects_malformed_actions_and_applies_only_valid_ones(tmp_path):
+    os.environ.update(ROS_ENV)
+    rclpy.init()
+    try:
+        fake = FakePolicy(act_dim=3)
+        summary_path = tmp_path / "episodes.jsonl"
+        bridge = NodeProcess("sim_bridge", params(env_id="Hopper-v5", episodes=1, max_episode_steps=20, seed=0,
+                                                  summary_path=summary_path, qos_depth=10),
+                             tmp_path / "bridge.log")
+        spin_until(fake.node, lambda: bridge.proc.poll() is not None, 120)
+        assert bridge.proc.returncode == 0, bridge.log()
+        episode, run = [json.loads(line) for line in summary_path.read_text().splitlines()]
+        assert not episode["failed"] and episode["length"] >= 1
+        # the valid action always came last: every step had two rejected answers before it
+        assert episode["rejected"] == 2 * episode["length"] == run["rejected"]
+        assert "action rejected" in bridge.log()
+        fake.node.destroy_node()
+    finally:
+        rclpy.shutdown()
+
+
+def _pids_with(text: str) -> list[int]:
+    out = subprocess.run(["pgrep", "-f", text], capture_output=True, text=True).stdout.split()
+    return [int(p) for p in out if int(p) != os.getpid()]
+
+
+def test_a_killed_policy_node_fails_the_run_clearly_and_leaves_no_orphans(cheetah_model, tmp_path):
+    log_dir = tmp_path / "logs"
+    env = ros_environment({"DMGDP_ROS_DOMAIN_ID": str(int(ROS_ENV["ROS_DOMAIN_ID"]) + 100)})
+    cli = subprocess.Popen([sys.executable, "-m", "dmgdp_core.cli", "closed-loop", "--model", str(cheetah_model),
+                            "--episodes", "20", "--action-timeout", "1.0", "--log-dir", str(log_dir), "--json"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 120
+        while not ((log_dir / "episodes.jsonl").exists() and (log_dir / "episodes.jsonl").read_text()):
+            assert time.monotonic() < deadline and cli.poll() is None, "the first episode never finished"
+            time.sleep(0.1)
+        node_pids = _pids_with(f"model_path:={cheetah_model}")
+        assert node_pids, "policy_node process not found"
+        for pid in node_pids:
+            os.kill(pid, signal.SIGKILL)
+        out, _ = cli.communicate(timeout=60)
+    finally:
+        if cli.poll() is None:
+            cli.kill()
+    assert cli.returncode == 1, out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert not summary["ok"]
+    assert any("policy_node died" in p for p in summary["problems"]), summary["problems"]
+    assert any("no valid action" in p for p in summary["problems"]), summary["problems"]
+    assert not _pids_with(str(log_dir)), "the bridge outlived the closed-loop command"
+    assert not _pids_with(f"model_path:={cheetah_model}")
