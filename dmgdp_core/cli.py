@@ -108,6 +108,18 @@ def _bench_closed_loop(args: argparse.Namespace) -> int:
     return 0 if result["ok"] else 1
 
 
+def _collect(args: argparse.Namespace) -> int:
+    from .collect import collect
+
+    summary = collect(args.env, args.dataset_id, args.steps, args.model, args.seed, args.root, args.max_episode_steps)
+    score = summary.get("normalized_score_mean")
+    print(f"recorded {summary['dataset_id']}: {summary['transitions']} transitions in {summary['episodes']} episodes "
+          f"of {summary['policy']}, return {summary['return_mean']:.1f}"
+          + (f", normalised score {score:.1f}" if score is not None else ""))
+    print(json.dumps(summary))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dmgdp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -147,6 +159,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=1, help="K sampled actions, argmax over min-Q in the graph")
     p.add_argument("--verify", action="store_true", help="compare with torch first (max |diff| <= 1e-5)")
     p.set_defaults(func=_export)
+
+    p = sub.add_parser("collect", help="record a Minari dataset from an ONNX model or random actions")
+    p.add_argument("--env", required=True, help="Gymnasium env id, e.g. Hopper-v5")
+    p.add_argument("--dataset-id", required=True, help="Minari id, e.g. mine/hopper/expert-v0")
+    p.add_argument("--steps", type=int, required=True, help="at least this many transitions (whole episodes)")
+    p.add_argument("--model", help="exported .onnx policy (default: uniform random actions)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-episode-steps", type=int)
+    p.add_argument("--root", help="datasets folder (default: MINARI_DATASETS_PATH)")
+    p.set_defaults(func=_collect)
 
     p = sub.add_parser("closed-loop", help="policy node + MuJoCo bridge as two processes over ROS 2 topics")
     p.add_argument("--model", required=True, help="exported .onnx policy")

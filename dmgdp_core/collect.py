@@ -30,7 +30,7 @@ def _datasets_root(root: str | os.PathLike | None):
 
 def record_dataset(env_id: str, dataset_id: str, steps: int, policy: Callable[[np.ndarray], np.ndarray] | None = None,
                    seed: int = 0, root: str | os.PathLike | None = None, max_episode_steps: int | None = None,
-                   description: str = "recorded by dmgdp"):
+                   description: str = "recorded by dmgdp", algorithm_name: str | None = None):
     """Whole episodes until at least `steps` transitions; terminations and truncations kept apart.
     Reference scores (D4RL random / expert) go into the metadata when the env is a known task."""
     import gymnasium as gym
@@ -61,9 +61,42 @@ def record_dataset(env_id: str, dataset_id: str, steps: int, policy: Callable[[n
     ref = reference_scores(env_id)
     with _datasets_root(root):
         dataset = minari.create_dataset_from_buffers(
-            dataset_id, buffers, env=env, eval_env=env, algorithm_name="random" if policy is None else "policy",
+            dataset_id, buffers, env=env, eval_env=env, algorithm_name=algorithm_name or ("random" if policy is None else "policy"),
             ref_min_score=ref[0] if ref else None, ref_max_score=ref[1] if ref else None,
             description=description, author="dmgdp", author_email="dmgdp@localhost",
             code_permalink="https://localhost/dmgdp")
     env.close()
     return dataset
+
+
+def collect(env_id: str, dataset_id: str, steps: int, model: str | None = None, seed: int = 0,
+            root: str | os.PathLike | None = None, max_episode_steps: int | None = None) -> dict:
+    """`dmgdp collect`: random actions, or an exported model through the torch-free runtime."""
+    import minari
+
+    from .evaluate import OnnxPolicy
+
+    policy, name = None, "random actions"
+    if model is not None:
+        import gymnasium as gym
+
+        from export.runtime import PolicyRuntime
+
+        env = gym.make(env_id)
+        obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+        env.close()
+        runtime = PolicyRuntime(model, obs_dim=obs_dim, act_dim=act_dim, seed=seed)
+        policy, name = OnnxPolicy(runtime), f"{runtime.provenance['algo']} model {os.path.basename(model)}"
+    with _datasets_root(root):
+        if dataset_id in minari.list_local_datasets():
+            raise FileExistsError(f"dataset {dataset_id} already exists under {os.environ.get('MINARI_DATASETS_PATH')}")
+    dataset = record_dataset(env_id, dataset_id, steps, policy, seed, root, max_episode_steps,
+                             description=f"{env_id}, {name}, recorded by dmgdp collect", algorithm_name=name)
+    returns = [float(np.sum(ep.rewards)) for ep in dataset.iterate_episodes()]
+    ref = reference_scores(env_id)
+    summary = {"dataset_id": dataset_id, "env_id": env_id, "policy": name, "episodes": len(returns),
+               "transitions": int(dataset.total_steps), "return_mean": float(np.mean(returns)),
+               "ref_scores": list(ref) if ref else None}
+    if ref:
+        summary["normalized_score_mean"] = 100.0 * (summary["return_mean"] - ref[0]) / (ref[1] - ref[0])
+    return summary

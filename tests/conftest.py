@@ -42,3 +42,17 @@ def run_cli(*args: str, env_root: Path | None = None, check: bool = True, timeou
     if check and proc.returncode != 0:
         raise AssertionError(f"dmgdp {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+SMALL = ["--set", "hidden_dim=32", "--set", "disc_hidden=32,32", "--set", "batch_size=64"]
+
+
+@pytest.fixture(scope="session")
+def hopper_model(datasets_root, tmp_path_factory) -> Path:
+    """A small dmgdp model trained on the recorded Hopper data (time limit 50), exported with K = 2."""
+    root = tmp_path_factory.mktemp("hopper_model")
+    run_cli("train", "--dataset", "test/hopper/random-v0", "--steps", "40", "--out", str(root / "run"),
+            "--eval-every", "0", *SMALL, "--set", "checkpoint_every=40", env_root=datasets_root)
+    run_cli("export", str(root / "run" / "checkpoint.pt"), "--out", str(root / "hopper.onnx"), "--candidates", "2",
+            env_root=datasets_root)
+    return root / "hopper.onnx"

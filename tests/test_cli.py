@@ -11,9 +11,8 @@ import pytest
 import torch
 
 from dmgdp_core.checkpoint import CheckpointError, agent_from_checkpoint, load_checkpoint
-from tests.conftest import DMGDP, ROOT, run_cli
+from tests.conftest import DMGDP, ROOT, SMALL, run_cli
 
-SMALL = ["--set", "hidden_dim=32", "--set", "disc_hidden=32,32", "--set", "batch_size=64"]
 
 
 def read_rows(path):

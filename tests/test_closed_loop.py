@@ -23,18 +23,6 @@ from dmgdp_core.train import Trainer  # noqa: E402
 from export.onnx_export import export_checkpoint  # noqa: E402
 from tests.conftest import ROOT, run_cli  # noqa: E402
 from tests.ros_helpers import ROS_ENV, NodeProcess, params, ros_environment, spin_until  # noqa: E402
-from tests.test_cli import SMALL  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def hopper_model(datasets_root, tmp_path_factory):
-    """A small dmgdp model trained on the recorded Hopper data (time limit 50 steps)."""
-    root = tmp_path_factory.mktemp("cl_hopper")
-    run_cli("train", "--dataset", "test/hopper/random-v0", "--steps", "40", "--out", str(root / "run"),
-            "--eval-every", "0", *SMALL, "--set", "checkpoint_every=40", env_root=datasets_root)
-    run_cli("export", str(root / "run" / "checkpoint.pt"), "--out", str(root / "hopper.onnx"), "--candidates", "2",
-            env_root=datasets_root)
-    return root / "hopper.onnx"
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,34 @@
+"""`dmgdp collect`: a Minari dataset recorded from an exported model or random actions, loadable for training."""
+
+import json
+
+from dmgdp_core.data import load_dataset
+from tests.conftest import run_cli
+
+
+def test_collect_records_a_dataset_the_trainer_can_load(hopper_model, tmp_path, monkeypatch):
+    root = tmp_path / "minari"
+    out = run_cli("collect", "--env", "Hopper-v5", "--dataset-id", "mine/hopper/model-v0", "--steps", "120",
+                  "--model", str(hopper_model), "--max-episode-steps", "30", "--root", str(root))
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert summary["transitions"] >= 120 and summary["policy"].startswith("dmgdp model")
+    assert summary["ref_scores"] == [-20.272305, 3234.3] and "normalized_score_mean" in summary
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    transitions, info = load_dataset("mine/hopper/model-v0")
+    assert info.env_id == "Hopper-v5" and info.max_episode_steps == 30
+    assert (info.ref_min_score, info.ref_max_score) == (-20.272305, 3234.3)
+    assert info.transitions == summary["transitions"] and transitions.observations.shape[1] == 11
+
+    again = run_cli("collect", "--env", "Hopper-v5", "--dataset-id", "mine/hopper/model-v0", "--steps", "10",
+                    "--root", str(root), check=False)
+    assert again.returncode == 2 and "already exists" in again.stderr
+
+
+def test_collect_refuses_a_model_made_for_another_environment(hopper_model, tmp_path):
+    proc = run_cli("collect", "--env", "HalfCheetah-v5", "--dataset-id", "mine/cheetah/x-v0", "--steps", "10",
+                   "--model", str(hopper_model), "--root", str(tmp_path), check=False)
+    assert proc.returncode == 2 and "obs_dim = 11, expected 17" in proc.stderr
+    random = run_cli("collect", "--env", "HalfCheetah-v5", "--dataset-id", "mine/cheetah/random-v0", "--steps", "50",
+                     "--max-episode-steps", "25", "--root", str(tmp_path))
+    assert json.loads(random.stdout.strip().splitlines()[-1])["policy"] == "random actions"
