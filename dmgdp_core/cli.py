@@ -120,6 +120,29 @@ def _collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep(args: argparse.Namespace) -> int:
+    from .sweep import SweepConfig, run_sweep
+
+    config = SweepConfig.load(args.config)
+    out = args.out or f"runs/sweeps/{config.name}"
+    print(f"sweep {config.name}: {len(config.trials())} trials into {out}"
+          + (f" on {args.address}" if args.address else " on a local Ray"))
+    result = run_sweep(config, out, args.address, args.resume)
+    print(f"{result['trials']} trials, {result['failed']} failed; report: dmgdp report {out}")
+    print(json.dumps(result))
+    return 0 if result["failed"] == 0 else 1
+
+
+def _report(args: argparse.Namespace) -> int:
+    from .report import write_report
+
+    result = write_report(args.sweep_dir, args.title)
+    print(f"wrote {result['report']} ({result['rows']} datasets x {len(result['columns'])} columns, "
+          f"{len(result['plots'])} plots)")
+    print(json.dumps(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dmgdp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -182,6 +205,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=float, default=0.0, help="realtime: steps/s (default: the env's control rate)")
     p.add_argument("--json", action="store_true", help="last line: the summary as one JSON object")
     p.set_defaults(func=_closed_loop)
+
+    p = sub.add_parser("sweep", help="a grid of training runs on Ray Tune (local, or a cluster with --address)")
+    p.add_argument("config", help="sweep YAML, or a shipped name: table1-cpu-small, ablations-cpu-small, table1-paper")
+    p.add_argument("--address", help="Ray cluster: auto, or ray://host:port (default: start a local Ray)")
+    p.add_argument("--resume", action="store_true", help="continue a sweep whose driver was stopped or killed")
+    p.add_argument("--out", help="sweep folder (default: runs/sweeps/NAME)")
+    p.set_defaults(func=_sweep)
+
+    p = sub.add_parser("report", help="Markdown + CSV table and plots from a sweep folder")
+    p.add_argument("sweep_dir")
+    p.add_argument("--title")
+    p.set_defaults(func=_report)
 
     bench = sub.add_parser("bench", help="benchmarks (last line: one JSON object)")
     bsub = bench.add_subparsers(dest="bench", required=True)

@@ -7,6 +7,7 @@ import json
 import random
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -34,8 +35,9 @@ class Trainer:
     """Trains one agent on one dataset into `out_dir` (checkpoint.pt, metrics.csv, eval.csv, tb/, PNG)."""
 
     def __init__(self, config: TrainConfig, out_dir: str | Path, resume: bool = False,
-                 data: tuple[Transitions, DatasetInfo] | None = None, progress: bool = True):
-        self.config, self.out_dir, self.progress = config, Path(out_dir), progress
+                 data: tuple[Transitions, DatasetInfo] | None = None, progress: bool = True,
+                 on_eval: Callable[[int, dict], None] | None = None):
+        self.config, self.out_dir, self.progress, self.on_eval = config, Path(out_dir), progress, on_eval
         self.ckpt_path = self.out_dir / CHECKPOINT_NAME
         if self.ckpt_path.exists() and not resume:
             raise FileExistsError(f"{self.ckpt_path} exists: pass --resume to continue it, or choose another --out")
@@ -113,6 +115,8 @@ class Trainer:
                                      if k in ("losses/critic_loss", "losses/bc_loss", "losses/disc_loss")})
                 if cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.steps):
                     self.last_eval = self.evaluate(step, writer)
+                    if self.on_eval is not None and self.last_eval is not None:
+                        self.on_eval(step, self.last_eval)
                 if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                     self.save(step)
         finally:

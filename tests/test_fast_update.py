@@ -20,7 +20,7 @@ from tests.reference_update import reference_update
 STEPS = 12
 
 
-@pytest.mark.filterwarnings("ignore:Seems like `optimizer.step()`")
+@pytest.mark.filterwarnings("ignore:Seems like:UserWarning")
 @pytest.mark.parametrize("algo", ["dmgdp", "dql", "dmgdp-noconf"])
 def test_fast_update_matches_the_plain_reference(algo):
     torch.manual_seed(0)

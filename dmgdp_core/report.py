@@ -1,0 +1,143 @@
+"""`dmgdp report SWEEP_DIR`: the paper's tables from a sweep's run folders.
+
+Writes report.md and report.csv (rows datasets, columns algorithms, final normalised score
+mean +- std over seeds, the best in each row in bold), one learning-curve PNG per dataset, and
+lambda.png (score against lambda, like Figure 2) when lambda was swept.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+
+def _read_eval(run: Path) -> list[tuple[int, float]]:
+    path = run / "eval.csv"
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return [(int(r["step"]), float(r["eval/normalized_score"])) for r in csv.DictReader(f)
+                if r.get("eval/normalized_score")]
+
+
+def collect_runs(sweep_dir: str | Path) -> list[dict]:
+    """One record per run folder: its grid point, its evaluation curve, and its final score."""
+    runs = []
+    for run in sorted((Path(sweep_dir) / "runs").glob("*")):
+        config_path = run / "config.json"
+        if not config_path.exists():
+            continue
+        config = json.loads(config_path.read_text())
+        curve = _read_eval(run)
+        runs.append({"name": run.name, "dataset": config["dataset"], "algo": config["algo"], "seed": config["seed"],
+                     "lam": config["lam"], "config": config, "curve": curve,
+                     "final": curve[-1][1] if curve and curve[-1][0] >= config["steps"] else None})
+    return runs
+
+
+def column_name(run: dict, swept: set[str]) -> str:
+    extra = [f"{k}={run['config'][k]}" for k in sorted(swept)]
+    return run["algo"] + (f" ({', '.join(extra)})" if extra else "")
+
+
+def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str = "") -> dict:
+    sweep_dir = Path(sweep_dir)
+    runs = collect_runs(sweep_dir)
+    if not runs:
+        raise ValueError(f"{sweep_dir} holds no finished or running trials (no runs/*/config.json)")
+    sweep = json.loads((sweep_dir / "sweep.json").read_text()) if (sweep_dir / "sweep.json").exists() else {}
+    swept = {k for k, v in sweep.get("grid", {}).items() if len(v) > 1}
+    table: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    missing = []
+    for run in runs:
+        if run["final"] is None:
+            missing.append(run["name"])
+            continue
+        table[run["dataset"]][column_name(run, swept)].append(run["final"])
+    columns = sorted({c for row in table.values() for c in row})
+    md_rows, csv_rows = [], []
+    for dataset in sorted(table):
+        cells, means = [], {c: np.mean(table[dataset][c]) for c in columns if table[dataset].get(c)}
+        best = max(means.values()) if means else None
+        for c in columns:
+            scores = table[dataset].get(c)
+            if not scores:
+                cells.append("")
+                continue
+            text = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}"
+            cells.append(f"**{text}**" if means[c] == best else text)
+            csv_rows.append({"dataset": dataset, "column": c, "mean": f"{np.mean(scores):.3f}",
+                             "std": f"{np.std(scores):.3f}", "seeds": len(scores)})
+        md_rows.append(f"| {dataset} | " + " | ".join(cells) + " |")
+    lines = [f"# {title or sweep.get('name', sweep_dir.name)}", "", preamble,
+             "Final D4RL-normalised score, mean ± std over seeds (n per cell in report.csv); best per row in bold.", "",
+             "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *md_rows, ""]
+    if missing:
+        lines += [f"Not finished (left out): {', '.join(missing)}", ""]
+    plots = _plot_curves(sweep_dir, runs, swept)
+    if "lam" in swept:
+        plots.append(_plot_lambda(sweep_dir, runs))
+    lines += [f"![{p.stem}]({p.name})" for p in plots]
+    (sweep_dir / "report.md").write_text("\n".join(lines) + "\n")
+    with open(sweep_dir / "report.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["dataset", "column", "mean", "std", "seeds"])
+        writer.writeheader()
+        writer.writerows(csv_rows)
+    return {"report": str(sweep_dir / "report.md"), "rows": len(md_rows), "columns": columns,
+            "plots": [str(p) for p in plots], "unfinished": missing}
+
+
+def _plot_curves(sweep_dir: Path, runs: list[dict], swept: set[str]) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for dataset in sorted({r["dataset"] for r in runs}):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        groups: dict[str, list[list[tuple[int, float]]]] = defaultdict(list)
+        for run in runs:
+            if run["dataset"] == dataset and run["curve"]:
+                groups[column_name(run, swept)].append(run["curve"])
+        for name, curves in sorted(groups.items()):
+            steps = sorted({s for c in curves for s, _ in c})
+            values = [[dict(c).get(s, np.nan) for s in steps] for c in curves]
+            mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+            ax.plot(steps, mean, label=name)
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        ax.set(xlabel="gradient steps", ylabel="normalised score", title=dataset)
+        ax.legend()
+        ax.grid(alpha=0.3)
+        path = sweep_dir / f"curves_{dataset.replace('/', '_')}.png"
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _plot_lambda(sweep_dir: Path, runs: list[dict]) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for (dataset, algo) in sorted({(r["dataset"], r["algo"]) for r in runs}):
+        by_lam: dict[float, list[float]] = defaultdict(list)
+        for r in runs:
+            if (r["dataset"], r["algo"]) == (dataset, algo) and r["final"] is not None:
+                by_lam[r["lam"]].append(r["final"])
+        lams = sorted(by_lam)
+        ax.errorbar(lams, [np.mean(by_lam[x]) for x in lams], [np.std(by_lam[x]) for x in lams], marker="o",
+                    capsize=3, label=f"{algo} {dataset}")
+    ax.set(xscale="log", xlabel="lambda", ylabel="normalised score", title="score against lambda (Figure 2)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    path = sweep_dir / "lambda.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

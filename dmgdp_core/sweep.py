@@ -1,0 +1,163 @@
+"""`dmgdp sweep`: a grid of training runs on Ray Tune, on this machine or a Ray cluster.
+
+One trial is one `Trainer` run. Each trial trains into a folder named after its grid point
+(`SWEEP_DIR/runs/<dataset>__<algo>__seed<k>[__key=value...]`) and resumes from the checkpoint
+there, so a sweep whose driver was killed continues where every trial stopped (`--resume`), and a
+trial that failed is retried once (Tune's FailureConfig). Ray keeps the experiment state in
+`SWEEP_DIR/tune/`; `dmgdp report SWEEP_DIR` reads the run folders.
+
+A sweep config (YAML):
+
+    name: table1-cpu-small
+    datasets: [d4rlgen/halfcheetah/medium-v0]
+    algos: [dmgdp, dql]
+    seeds: [0, 1]
+    grid: {lam: [0.5, 1.0]}      # optional: any TrainConfig field, swept
+    set: {eval_episodes: 5}      # optional: any TrainConfig field, fixed
+    steps: 20000
+    cpus_per_trial: 1
+    max_concurrent: 2
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+SHIPPED = Path(__file__).parent / "sweeps"
+
+
+@dataclass
+class SweepConfig:
+    name: str
+    datasets: list[str]
+    algos: list[str]
+    seeds: list[int]
+    steps: int
+    grid: dict[str, list[Any]] = field(default_factory=dict)
+    set: dict[str, Any] = field(default_factory=dict)
+    cpus_per_trial: float = 1.0
+    gpus_per_trial: float = 0.0
+    max_concurrent: int = 0  # 0: as many as the resources allow
+
+    @classmethod
+    def load(cls, path_or_name: str | os.PathLike) -> "SweepConfig":
+        """A YAML file, or the name of a shipped config (dmgdp_core/sweeps/NAME.yaml)."""
+        import yaml
+
+        path = Path(path_or_name)
+        if not path.exists() and (SHIPPED / f"{path_or_name}.yaml").exists():
+            path = SHIPPED / f"{path_or_name}.yaml"
+        if not path.is_file():
+            raise ValueError(f"sweep config {path_or_name} not found (shipped: {sorted(p.stem for p in SHIPPED.glob('*.yaml'))})")
+        values = yaml.safe_load(path.read_text()) or {}
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"sweep config {path}: unknown keys {unknown}; known: {sorted(known)}")
+        try:
+            config = cls(**values)
+        except TypeError as exc:
+            raise ValueError(f"sweep config {path}: {exc}") from None
+        config.validate()
+        return config
+
+    def validate(self) -> None:
+        from .config import ALGORITHMS, TrainConfig
+
+        for algo in self.algos:
+            if algo not in ALGORITHMS:
+                raise ValueError(f"sweep {self.name}: unknown algo {algo!r}; choose from {sorted(ALGORITHMS)}")
+        fields = set(TrainConfig.__dataclass_fields__)
+        for key in [*self.grid, *self.set]:
+            if key not in fields:
+                raise ValueError(f"sweep {self.name}: {key!r} is not a TrainConfig field")
+        if not (self.datasets and self.algos and self.seeds and self.steps > 0):
+            raise ValueError(f"sweep {self.name}: needs datasets, algos, seeds and steps > 0")
+
+    def trials(self) -> list[dict[str, Any]]:
+        """Every grid point: dataset x algo x seed x the `grid` hyperparameters."""
+        keys = sorted(self.grid)
+        points = []
+        for dataset, algo, seed, *values in itertools.product(self.datasets, self.algos, self.seeds,
+                                                               *(self.grid[k] for k in keys)):
+            points.append({"dataset": dataset, "algo": algo, "seed": seed, "hparams": dict(zip(keys, values))})
+        return points
+
+
+def trial_name(point: dict[str, Any]) -> str:
+    parts = [point["dataset"].replace("/", "-"), point["algo"], f"seed{point['seed']}"]
+    parts += [f"{k}={v}" for k, v in sorted(point["hparams"].items())]
+    return "__".join(parts)
+
+
+def train_trial(point: dict[str, Any], sweep_dir: str, steps: int, fixed: dict[str, Any],
+                report=None) -> dict:
+    """One grid point, resumable: the body of a Ray trial (also callable without Ray)."""
+    from .config import TrainConfig
+    from .train import CHECKPOINT_NAME, Trainer
+
+    out = Path(sweep_dir) / "runs" / trial_name(point)
+    overrides = {**fixed, **point["hparams"], "seed": point["seed"], "steps": steps}
+    config = TrainConfig.for_task(point["dataset"], point["algo"], **overrides)
+    on_eval = None
+    if report is not None:
+        on_eval = lambda step, summary: report({"step": step, **_scores(summary)})  # noqa: E731
+    result = Trainer(config, out, resume=(out / CHECKPOINT_NAME).exists(), progress=False, on_eval=on_eval).run()
+    final = {"step": result["step"], "done": True, **_scores(result["eval"] or {})}
+    (out / "result.json").write_text(json.dumps({**point, **final}))
+    return final
+
+
+def _scores(summary: dict) -> dict:
+    return {k: summary[k] for k in ("return_mean", "normalized_score_mean") if summary.get(k) is not None}
+
+
+def _ray_trial(params: dict) -> None:
+    from ray import tune
+
+    train_trial(params["point"], params["sweep_dir"], params["steps"], params["fixed"], report=tune.report)
+    # a last report so Tune records the finished trial's final score
+    result = json.loads((Path(params["sweep_dir"]) / "runs" / trial_name(params["point"]) / "result.json").read_text())
+    tune.report({k: v for k, v in result.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
+
+
+def run_sweep(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | None = None,
+              resume: bool = False) -> dict:
+    import ray
+    from ray import tune
+
+    sweep_dir = Path(sweep_dir).resolve()
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    (sweep_dir / "sweep.json").write_text(json.dumps(config.__dict__, indent=2))
+    env = {k: os.environ[k] for k in ("MINARI_DATASETS_PATH", "OMP_NUM_THREADS") if k in os.environ}
+    ray.init(address=address, runtime_env={"env_vars": env}, include_dashboard=False,
+             log_to_driver=False, configure_logging=True, logging_level="WARNING")
+    try:
+        trainable = tune.with_resources(_ray_trial, {"cpu": config.cpus_per_trial, "gpu": config.gpus_per_trial})
+        storage = str(sweep_dir / "tune")
+        restored = resume and tune.Tuner.can_restore(os.path.join(storage, config.name))
+        if restored:
+            tuner = tune.Tuner.restore(os.path.join(storage, config.name), trainable, resume_errored=True,
+                                       restart_errored=False)
+        else:
+            points = config.trials()
+            space = {"point": tune.grid_search(points), "sweep_dir": str(sweep_dir), "steps": config.steps,
+                     "fixed": config.set}
+            tuner = tune.Tuner(
+                trainable, param_space=space,
+                tune_config=tune.TuneConfig(max_concurrent_trials=config.max_concurrent or None,
+                                            trial_name_creator=lambda t: trial_name(t.config["point"]),
+                                            trial_dirname_creator=lambda t: trial_name(t.config["point"])),
+                run_config=tune.RunConfig(name=config.name, storage_path=storage,
+                                          failure_config=tune.FailureConfig(max_failures=1), verbose=1))
+        results = tuner.fit()
+        failed = [str(r.error).splitlines()[0] for r in results if r.error is not None]
+        return {"sweep_dir": str(sweep_dir), "trials": len(results), "failed": len(failed), "errors": failed,
+                "restored": bool(restored)}
+    finally:
+        ray.shutdown()

@@ -1,0 +1,71 @@
+"""Sweeps on Ray Tune: config checks, and a tiny sweep run end to end, killed, resumed and reported."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+from dmgdp_core.sweep import SweepConfig
+from tests.conftest import DMGDP, ROOT, run_cli
+
+TINY = {"name": "tiny", "datasets": ["test/hopper/random-v0"], "algos": ["dmgdp", "dql"], "seeds": [0], "steps": 40,
+        "set": {"hidden_dim": 32, "disc_hidden": [32, 32], "batch_size": 64, "eval_every": 20, "eval_episodes": 1,
+                "eval_candidates": 2, "checkpoint_every": 10, "log_every": 10}}
+
+
+def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
+    assert len(SweepConfig.load("table1-cpu-small").trials()) == 8
+    assert len(SweepConfig.load("ablations-cpu-small").trials()) == 9
+    assert len(SweepConfig.load("table1-paper").trials()) == 15 * 2 * 5
+    for bad, message in (({**TINY, "algos": ["sac"]}, "unknown algo"), ({**TINY, "grid": {"lr": [1]}}, "not a TrainConfig"),
+                         ({**TINY, "epochs": 3}, "unknown keys")):
+        path = tmp_path / "bad.yaml"
+        path.write_text(yaml.safe_dump(bad))
+        with pytest.raises(ValueError, match=message):
+            SweepConfig.load(path)
+
+
+def _session_alive(sid: int) -> bool:
+    return subprocess.run(["pgrep", "-s", str(sid)], capture_output=True).returncode == 0
+
+
+def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_root, tmp_path):
+    config = tmp_path / "tiny.yaml"
+    config.write_text(yaml.safe_dump(TINY))
+    out = tmp_path / "sweep"
+    env = dict(os.environ, MINARI_DATASETS_PATH=str(datasets_root), OMP_NUM_THREADS="1")
+    driver = subprocess.Popen([*DMGDP, "sweep", str(config), "--out", str(out)], cwd=ROOT, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    checkpoints = lambda: list((out / "runs").glob("*/checkpoint.pt"))  # noqa: E731
+    deadline = time.monotonic() + 300
+    while not checkpoints():
+        assert driver.poll() is None and time.monotonic() < deadline, "no trial checkpointed"
+        time.sleep(0.2)
+    # the driver, its local Ray cluster and the trial workers die at once, as on a lost machine
+    subprocess.run(["pkill", "-KILL", "-s", str(driver.pid)])
+    driver.wait(30)
+    deadline = time.monotonic() + 30
+    while _session_alive(driver.pid) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    killed_at = {p.parent.name for p in checkpoints()}
+
+    resumed = run_cli("sweep", str(config), "--out", str(out), "--resume", env_root=datasets_root)
+    result = json.loads(resumed.stdout.strip().splitlines()[-1])
+    assert result == {**result, "trials": 2, "failed": 0, "restored": True}
+    for run in (out / "runs").iterdir():
+        final = json.loads((run / "result.json").read_text())
+        assert final["step"] == 40 and final["done"]
+        steps = [int(line.split(",")[0]) for line in (run / "metrics.csv").read_text().splitlines()[1:]]
+        assert steps == [10, 20, 30, 40], f"{run.name}: a resumed run logs each step once"
+    assert killed_at, "the kill came before any checkpoint"
+
+    report = json.loads(run_cli("report", str(out)).stdout.strip().splitlines()[-1])
+    assert report["columns"] == ["dmgdp", "dql"] and report["rows"] == 1 and not report["unfinished"]
+    table = (out / "report.md").read_text()
+    assert "| test/hopper/random-v0 |" in table and "**" in table and "±" in table
+    assert all(os.path.getsize(p) > 0 for p in report["plots"])
