@@ -8,7 +8,9 @@ export MINARI_DATASETS_PATH ?= $(DATASETS)
 # One torch thread: faster and steadier than two on the shared 2-core machine (see README).
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: setup demo test bench clean
+MODEL ?= models/halfcheetah-medium-dmgdp.onnx
+
+.PHONY: setup demo toy test bench clean
 
 setup: $(STAMP)
 
@@ -21,7 +23,12 @@ $(STAMP): pyproject.toml dmgdp_ros/setup.py sim_bridge/setup.py
 		-e ./dmgdp_ros -e ./sim_bridge
 	touch $(STAMP)
 
+# The shipped DMGDP model served by the ROS 2 node, driving MuJoCo HalfCheetah over topics.
 demo: $(STAMP)
+	$(VENV)/bin/dmgdp closed-loop --model $(MODEL) --env HalfCheetah-v5 --episodes 3 --mode lockstep --seed 0
+
+# The paper's Figure 1 task: runs/toy/figure1.png
+toy: $(STAMP)
 	$(VENV)/bin/dmgdp toy --out runs/toy
 
 test: $(STAMP)
@@ -30,6 +37,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/dmgdp bench train-step --algo dmgdp --obs-dim 17 --act-dim 6 --batch 256
 	$(VENV)/bin/dmgdp bench train-step --algo dql --obs-dim 17 --act-dim 6 --batch 256
+	$(VENV)/bin/dmgdp bench ros --model $(MODEL)
+	$(VENV)/bin/dmgdp bench closed-loop --model $(MODEL) --env HalfCheetah-v5 --realtime-episodes 3 --rate-hz 125
 
 clean:
 	rm -rf $(VENV) runs build install log
