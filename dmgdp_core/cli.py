@@ -92,7 +92,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
     from sim_bridge.closed_loop import print_summary, run_closed_loop
 
     result = run_closed_loop(args.model, args.env, args.episodes, args.mode, args.seed, args.max_episode_steps,
-                             args.action_timeout, args.log_dir, args.rate_hz)
+                             args.action_timeout, args.log_dir, args.rate_hz, args.record)
     summary = result.summary()
     print_summary(summary)
     if args.json:
@@ -203,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-timeout", type=float, default=5.0, help="lockstep: seconds before an episode fails")
     p.add_argument("--log-dir", help="node logs and episodes.jsonl (default: a temporary folder)")
     p.add_argument("--rate-hz", type=float, default=0.0, help="realtime: steps/s (default: the env's control rate)")
+    p.add_argument("--record", help="render episode 0 offscreen into this .mp4 or .gif")
     p.add_argument("--json", action="store_true", help="last line: the summary as one JSON object")
     p.set_defaults(func=_closed_loop)
 

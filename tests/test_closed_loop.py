@@ -46,7 +46,9 @@ def closed_loop(model, *args, log_dir):
 
 
 def test_lockstep_returns_equal_the_in_process_eval_of_the_same_model(hopper_model, tmp_path):
-    proc, summary = closed_loop(hopper_model, "--episodes", "3", "--seed", "7", log_dir=tmp_path)
+    video = tmp_path / "episode0.mp4"
+    proc, summary = closed_loop(hopper_model, "--episodes", "3", "--seed", "7", "--record", str(video),
+                                log_dir=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert summary["ok"] and summary["rejected"] == 0 and summary["missed"] == 0
     assert summary["rtt_p50_us"] > 0 and summary["steps_per_s"] > 0 and len(summary["returns"]) == 3
@@ -58,6 +60,11 @@ def test_lockstep_returns_equal_the_in_process_eval_of_the_same_model(hopper_mod
     episodes = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert [e["type"] for e in episodes] == ["episode"] * 3 + ["run"]
     assert all(e["terminated"] or e["truncated"] for e in episodes[:3])
+    # episode 0 rendered offscreen: its first observation and every step after it
+    import imageio.v2 as imageio
+
+    reader = imageio.get_reader(video, format="FFMPEG")
+    assert reader.count_frames() == summary["lengths"][0] + 1 and reader.get_data(0).std() > 0
 
 
 def test_realtime_mode_paces_steps_and_counts_missed_actions(hopper_model, tmp_path):

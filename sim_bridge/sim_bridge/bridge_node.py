@@ -52,6 +52,8 @@ PARAMETERS = {
     "qos_reliability": ("reliable", "reliable or best_effort"),
     "qos_depth": (1, "history depth of the observation and action topics"),
     "ref_scores": ([0.0], "[random, expert] returns for the normalised score; one value: the D4RL table"),
+    "record_path": ("", "render episode 0 offscreen into this .mp4 or .gif (MUJOCO_GL=egl or osmesa)"),
+    "record_size": ([480, 360], "width and height of the recording"),
 }
 
 
@@ -69,7 +71,7 @@ class BridgeNode(Node):
         if p["qos_reliability"] not in RELIABILITY:
             raise ValueError(f"parameter qos_reliability must be one of {list(RELIABILITY)}")
         self.p = p
-        self.env = self._make_env(p["env_id"], p["max_episode_steps"])
+        self.env = self._make_env(p["env_id"], p["max_episode_steps"], p["record_path"], list(p["record_size"]))
         self.act_dim = int(np.prod(self.env.action_space.shape))
         self.dt = float(self.env.unwrapped.dt)
         ref = list(p["ref_scores"])
@@ -90,10 +92,11 @@ class BridgeNode(Node):
         self.sim_time = 0.0
 
     @staticmethod
-    def _make_env(env_id: str, max_episode_steps: int):
+    def _make_env(env_id: str, max_episode_steps: int, record_path: str, size: list[int]):
         import gymnasium as gym
 
-        return gym.make(env_id, max_episode_steps=max_episode_steps or None)
+        render = {"render_mode": "rgb_array", "width": size[0], "height": size[1]} if record_path else {}
+        return gym.make(env_id, max_episode_steps=max_episode_steps or None, **render)
 
     # ------------------------------------------------------------------ topics
     def _on_action(self, msg: Float64MultiArray) -> None:
@@ -147,6 +150,7 @@ class BridgeNode(Node):
         action = np.zeros(self.act_dim)  # realtime: applied until the first answer arrives
         period = 1.0 / self.p["realtime_rate_hz"] if self.p["realtime_rate_hz"] > 0 else self.dt
         next_tick = time.perf_counter() + period
+        frames = [self.env.render()] if self.p["record_path"] and episode == 0 else None
         while not (terminated or truncated):
             sent = self._publish_observation(obs)
             if self.p["mode"] == "lockstep":
@@ -169,11 +173,32 @@ class BridgeNode(Node):
             steps += 1
             self.sim_time += self.dt
             self._publish_clock()
+            if frames is not None:
+                frames.append(self.env.render())
+        if frames is not None:
+            self._write_recording(frames)
         score = normalized_score(total, self.ref)
         return {"type": "episode", "episode": episode, "seed": seed, "return": total, "length": steps,
                 "normalized_score": score, "terminated": bool(terminated), "truncated": bool(truncated),
                 "failed": failure is not None, "reason": failure, "missed": missed,
                 "rejected": self.rejected - rejected_before, "wall_s": time.perf_counter() - started}
+
+    def _write_recording(self, frames: list[np.ndarray]) -> None:
+        """Atomically: a half-written video is never left under the requested name."""
+        import os
+
+        import imageio.v2 as imageio
+
+        path = self.p["record_path"]
+        root, ext = os.path.splitext(path)
+        tmp = f"{root}.partial{ext}"
+        fps = 1.0 / self.dt
+        if ext.lower() == ".gif":
+            imageio.mimsave(tmp, frames, duration=1000.0 * self.dt, loop=0)
+        else:
+            imageio.mimsave(tmp, frames, fps=fps, macro_block_size=8)
+        os.replace(tmp, path)
+        self.get_logger().info(f"recorded episode 0 ({len(frames)} frames at {fps:.0f} fps) to {path}")
 
     def run(self) -> bool:
         """All episodes; True when none failed."""

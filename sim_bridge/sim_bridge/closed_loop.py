@@ -61,7 +61,8 @@ def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
 
 def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, mode: str = "lockstep",
                     seed: int = 0, max_episode_steps: int | None = None, action_timeout_s: float = 5.0,
-                    log_dir: str | Path | None = None, rate_hz: float = 0.0, echo=print) -> ClosedLoopResult:
+                    log_dir: str | Path | None = None, rate_hz: float = 0.0, record: str | Path | None = None,
+                    echo=print) -> ClosedLoopResult:
     from export.runtime import PolicyRuntime
 
     runtime = PolicyRuntime(model)  # refuses a bad model here, before any process starts
@@ -74,6 +75,7 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     summary_path.unlink(missing_ok=True)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=_domain_id(),
                OMP_NUM_THREADS="1")
+    env.setdefault("MUJOCO_GL", "egl")  # offscreen rendering for --record (no display needed)
     ref = list(runtime.ref_scores) if runtime.ref_scores else [0.0]
     node_cmd = [str(BIN / "policy_node"), "--ros-args", "-p", f"model_path:={Path(model).resolve()}",
                 "-p", f"seed:={seed}", "-p", "qos_depth:=1",
@@ -84,6 +86,7 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                   "-p", f"max_episode_steps:={max_episode_steps or runtime.max_episode_steps or 0}",
                   "-p", f"summary_path:={summary_path}", "-p", f"action_timeout_s:={action_timeout_s}",
                   "-p", f"realtime_rate_hz:={float(rate_hz)}",
+                  "-p", f"record_path:={Path(record).resolve() if record else ''}",
                   "-p", f"ref_scores:=[{','.join(str(float(v)) for v in ref)}]"]
     echo(f"closed loop: {Path(model).name} on {env_id}, {episodes} episode(s), {mode}, seed {seed}, "
          f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {log_dir}")
