@@ -8,13 +8,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .native import mish_library
+
 
 class _MishFunction(torch.autograd.Function):
-    """mish(x) = x tanh(softplus(x)), written with exp and in-place arithmetic.
+    """mish(x) = x tanh(softplus(x)), its derivative written out.
 
     aten::mish and its backward were about 40 % of a training step on this CPU (300 us per
-    256 x 256 call, slower than the matmul before it); this form costs about a quarter of that.
-    With n = e^x (e^x + 2): tanh(softplus(x)) = n / (n + 2), and
+    256 x 256 call, slower than the matmul before it). On CPU float32 tensors the fused C kernel of
+    `native/` does each direction in one pass; elsewhere (CUDA, other dtypes, no compiler) the
+    exp-form below runs, about a quarter of aten's cost on the CPU. With n = e^x (e^x + 2):
+    tanh(softplus(x)) = n / (n + 2), and
     mish'(x) = tanh(softplus(x)) + x sigmoid(x) (1 - tanh(softplus(x))^2).
     Only once differentiable: no second derivative goes through a Mish (the gradient penalty
     differentiates the discriminator, which has none).
@@ -22,6 +26,14 @@ class _MishFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        lib = mish_library() if x.device.type == "cpu" and x.dtype == torch.float32 else None
+        ctx.native = lib is not None
+        if lib is not None:
+            x = x.contiguous()
+            y, e = torch.empty_like(x), torch.empty_like(x)
+            lib.mish_forward(x.data_ptr(), y.data_ptr(), e.data_ptr(), x.numel())
+            ctx.save_for_backward(x, e)  # e^x: the backward needs no second exp
+            return y
         e = x.clamp(max=20.0).exp_()  # for x > 20, tanh(softplus(x)) is 1.0 in float32
         n = e.mul_(e + 2.0)
         tanh_softplus = n.div_(n + 2.0)
@@ -31,6 +43,11 @@ class _MishFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        if ctx.native:
+            x, e = ctx.saved_tensors
+            grad, out = grad.contiguous(), torch.empty_like(x)
+            mish_library().mish_backward(x.data_ptr(), e.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
+            return out
         x, tsp = ctx.saved_tensors
         x_sigmoid = torch.sigmoid(x).mul_(x)
         slope = torch.addcmul(torch.ones_like(tsp), tsp, tsp, value=-1.0).mul_(x_sigmoid).add_(tsp)

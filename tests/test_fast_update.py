@@ -45,7 +45,14 @@ def test_fast_update_matches_the_plain_reference(algo):
     assert fast.actor.denoiser.body[0].weight.sub(Agent(config, 17, 6).actor.denoiser.body[0].weight).abs().max() > 1e-3
 
 
-def test_fast_mish_matches_aten_in_value_and_gradient():
+@pytest.mark.parametrize("path", ["native", "torch"])
+def test_fast_mish_matches_aten_in_value_and_gradient(path, monkeypatch):
+    from dmgdp_core import networks
+
+    if path == "torch":
+        monkeypatch.setattr(networks, "mish_library", lambda: None)
+    else:
+        assert networks.mish_library() is not None, "the C kernel did not build on this machine"
     x = torch.cat([torch.linspace(-100, 100, 2001), torch.randn(1000) * 3]).requires_grad_(True)
     y = mish(x)
     (g,) = torch.autograd.grad(y.sum(), x)
