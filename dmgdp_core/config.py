@@ -74,7 +74,11 @@ class TrainConfig:
     lam: float = 1.0  # lambda (Diffusion-QL's eta): weight of the BC / diffusion loss in Eq. 17
     gp_weight: float = 10.0  # mu, WGAN-GP gradient penalty (Eq. 18)
     score_weight: float = 1.0  # weight of S_D in Eq. 17 (1 in the paper)
-    score_c: float = 1.01  # c in S_D = -log(c - D) (Eq. 15); c > 1 keeps it finite for D -> 1
+    # c in S_D = -log(c - D) (Eq. 15; the paper gives no value). dS_D/dD = 1 / (c - D) is at most
+    # 1 / (c - 1): with c = 1.01 that is 100, the score's gradient swamped alpha * Q, the actor fooled
+    # D (D(fake) > D(real) throughout) and halfcheetah-medium collapsed to a score of -0.5 at 25k steps
+    # (runs/failed in the model card). c = 2 bounds it by 1, the scale of the normalised Q term.
+    score_c: float = 2.0
     d_min: float = 1e-3  # D(s, a) floor in the confidence ratio's denominator
     confidence_max: float = 10.0  # cap of the per-sample confidence ratio (Eq. 14)
 
