@@ -19,6 +19,7 @@ import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray
 
 from export.runtime import PolicyRuntime
@@ -50,6 +51,12 @@ class _Driver:
         self.arrivals: list[float] = []
         self.node.create_subscription(Float64MultiArray, "action",
                                       lambda _: self.arrivals.append(time.perf_counter()), QOS)
+        self.diagnostics: dict[str, str] = {}  # the policy node's latest status values
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            self.diagnostics = {kv.key: kv.value for kv in status.values}
 
     def wait_for_peer(self, timeout: float = 30.0) -> None:
         deadline = time.monotonic() + timeout
@@ -115,6 +122,11 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
             try:
                 driver.wait_for_peer()
                 result[f"{name}_p50_us"], result[f"{name}_p99_us"] = _percentiles(driver.round_trips(observation, count))
+                if name == "rtt":  # the node's own inference time, from its diagnostics
+                    deadline = time.monotonic() + 3.0
+                    while "inference_p50_us" not in driver.diagnostics and time.monotonic() < deadline:
+                        rclpy.spin_once(driver.node, timeout_sec=0.1)
+                    result["node_inference_p50_us"] = float(driver.diagnostics.get("inference_p50_us", "nan"))
             finally:
                 _stop(proc)
             driver.arrivals.clear()
@@ -141,6 +153,7 @@ def print_bench_ros(r: dict) -> None:
     print(f"  echo node    p50 {r['echo_p50_us']:8.0f} us   p99 {r['echo_p99_us']:8.0f} us")
     print(f"  policy node  p50 {r['rtt_p50_us']:8.0f} us   p99 {r['rtt_p99_us']:8.0f} us   "
           f"({r['rtt_over_echo_p50']:.2f}x / {r['rtt_over_echo_p99']:.2f}x the echo)")
+    print(f"  of which inference in the node: p50 {r['node_inference_p50_us']:.0f} us (its diagnostics)")
     print(f"timer mode at {r['timer_hz']:.0f} Hz, {r['timer_cycles']} cycles seen by a subscriber: "
           f"period p50 {r['timer_period_p50_us']:.0f} us, |jitter| p99 {r['timer_jitter_p99_us']:.0f} us")
     print(json.dumps(r))
