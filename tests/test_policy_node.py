@@ -264,3 +264,15 @@ def test_colcon_build_and_ros2_run_resolution(tmp_path, node_env, models):
     finally:
         run.send_signal(signal.SIGINT)
         assert run.wait(10) == 0
+
+
+@pytest.mark.parametrize("package", ["dmgdp_ros", "sim_bridge"])
+def test_package_xml_passes_catkin_pkg_validation(package):
+    """A malformed package.xml silently demotes an ament_python package to a plain Python one."""
+    from catkin_pkg.package import parse_package
+
+    pkg = parse_package(str(ROOT / package))
+    pkg.validate()
+    assert pkg.name == package and pkg.get_build_type() == "ament_python"
+    assert (ROOT / package / "resource" / package).exists()
+    assert f"$base/lib/{package}" in (ROOT / package / "setup.cfg").read_text()
