@@ -101,9 +101,13 @@ def _closed_loop(args: argparse.Namespace) -> int:
 
 
 def _bench_closed_loop(args: argparse.Namespace) -> int:
-    from sim_bridge.closed_loop import bench_closed_loop, print_bench_closed_loop
+    from sim_bridge.closed_loop import ClosedLoopError, bench_closed_loop, print_bench_closed_loop
 
-    result = bench_closed_loop(args.model, args.env, args.episodes, args.realtime_episodes, args.rate_hz)
+    try:
+        result = bench_closed_loop(args.model, args.env, args.episodes, args.realtime_episodes, args.rate_hz)
+    except ClosedLoopError as exc:
+        print(f"dmgdp bench closed-loop: {exc}", file=sys.stderr)
+        return 1
     print_bench_closed_loop(result)
     return 0 if result["ok"] else 1
 

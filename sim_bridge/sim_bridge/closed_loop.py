@@ -86,8 +86,9 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                   "-p", f"max_episode_steps:={max_episode_steps or runtime.max_episode_steps or 0}",
                   "-p", f"summary_path:={summary_path}", "-p", f"action_timeout_s:={action_timeout_s}",
                   "-p", f"realtime_rate_hz:={float(rate_hz)}",
-                  "-p", f"record_path:={Path(record).resolve() if record else ''}",
                   "-p", f"ref_scores:=[{','.join(str(float(v)) for v in ref)}]"]
+    if record:  # rcl cannot parse an empty `-p name:=`
+        bridge_cmd += ["-p", f"record_path:={Path(record).resolve()}"]
     echo(f"closed loop: {Path(model).name} on {env_id}, {episodes} episode(s), {mode}, seed {seed}, "
          f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {log_dir}")
     problems: list[str] = []
@@ -166,6 +167,8 @@ def bench_closed_loop(model: str | Path, env_id: str | None = None, episodes: in
     realtime = run_closed_loop(model, env_id, realtime_episodes, "realtime", seed, rate_hz=rate_hz,
                                echo=quiet).summary()
     steps = sum(realtime["lengths"])
+    if not (lockstep["ok"] and realtime["ok"]):
+        raise ClosedLoopError(f"closed loop failed: {lockstep['problems'] + realtime['problems']}")
     return {"model": str(model), "env_id": lockstep["env_id"],
             "in_process_steps_per_s": in_process["steps_per_s"], "lockstep_steps_per_s": lockstep["steps_per_s"],
             "lockstep_over_in_process": lockstep["steps_per_s"] / in_process["steps_per_s"],
