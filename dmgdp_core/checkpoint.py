@@ -26,6 +26,9 @@ def atomic_write(path: str | os.PathLike, write_fn) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a model file must be readable by the robot's user
     try:
         with os.fdopen(fd, "wb") as f:
             write_fn(f)
