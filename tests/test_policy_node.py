@@ -117,6 +117,8 @@ def start(ros, node_env, tmp_path):
 
     def _start(joint_state=False, **parameters):
         parameters.setdefault("qos_depth", 10)
+        # the watchdog only where a test asks for it: on a loaded machine a pause could fire it
+        parameters.setdefault("observation_timeout_s", 60.0)
         node = NodeProcess("policy_node", params(**parameters), tmp_path / f"node{len(started)}.log", env=node_env)
         probe = Probe(joint_state)
         started.append((node, probe))
