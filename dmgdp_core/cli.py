@@ -29,7 +29,8 @@ def _eval(args: argparse.Namespace) -> int:
     if args.checkpoint.endswith(".onnx"):
         result = evaluate_model(args.checkpoint, args.episodes, args.seed, args.env, args.max_episode_steps).summary()
     else:
-        result = evaluate_checkpoint(args.checkpoint, args.episodes, args.candidates, args.seed, args.env).summary()
+        result = evaluate_checkpoint(args.checkpoint, args.episodes, args.candidates, args.seed, args.env,
+                                     args.max_episode_steps).summary()
     score = result.get("normalized_score_mean")
     print(f"return {result['return_mean']:.1f} +- {result['return_std']:.1f} over {args.episodes} episodes"
           + (f", normalised score {score:.1f} +- {result['normalized_score_std']:.1f}" if score is not None else ""))

@@ -94,7 +94,7 @@ def evaluate_model(path: str, episodes: int = 10, seed: int = 100, env_id: str |
 
 
 def evaluate_checkpoint(path: str, episodes: int = 10, candidates: int = 50, seed: int = 100,
-                        env_id: str | None = None) -> EvalResult:
+                        env_id: str | None = None, max_episode_steps: int | None = None) -> EvalResult:
     from .checkpoint import CheckpointError, agent_from_checkpoint
 
     agent, payload = agent_from_checkpoint(path)
@@ -107,4 +107,4 @@ def evaluate_checkpoint(path: str, episodes: int = 10, candidates: int = 50, see
     policy = TorchPolicy(agent, Normalizer.from_dict(payload["normalizer"]), info["action_low"],
                          info["action_high"], candidates)
     ref = reference_scores(env_id, info.get("ref_min_score"), info.get("ref_max_score"))
-    return run_episodes(policy, env_id, episodes, seed, ref, info.get("max_episode_steps"))
+    return run_episodes(policy, env_id, episodes, seed, ref, max_episode_steps or info.get("max_episode_steps"))

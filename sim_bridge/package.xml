@@ -7,6 +7,7 @@
   <maintainer email="dmgdp-maintainers@example.com">DMGDP maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <exec_depend>dmgdp_ros</exec_depend>  <!-- closed_loop starts its policy_node -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>

@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from dmgdp_ros.processes import stop_process
+
 BIN = Path(sys.executable).parent
 # Every test session gets a DDS domain of its own, on loopback only (REFERENCE.md section 4).
 ROS_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(10 + os.getpid() % 90)}
@@ -47,15 +49,9 @@ class NodeProcess:
         return self.proc.poll() is None
 
     def stop(self, sig=signal.SIGINT, timeout: float = 10.0) -> int:
-        if self.alive():
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        code = stop_process(self.proc, sig, timeout)
         self._log.close()
-        return self.proc.returncode
+        return code
 
 
 def params(**values) -> list[str]:

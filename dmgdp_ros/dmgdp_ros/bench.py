@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -23,6 +22,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray
 
 from export.runtime import PolicyRuntime
+
+from .processes import stop_process
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -93,14 +94,6 @@ def _start(command: list[str], env: dict) -> subprocess.Popen:
     return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-
-
 def _percentiles(x: np.ndarray) -> tuple[float, float]:
     p50, p99 = np.percentile(x, [50, 99])
     return float(p50), float(p99)
@@ -128,7 +121,7 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
                         rclpy.spin_once(driver.node, timeout_sec=0.1)
                     result["node_inference_p50_us"] = float(driver.diagnostics.get("inference_p50_us", "nan"))
             finally:
-                _stop(proc)
+                stop_process(proc)
             driver.arrivals.clear()
         proc = _start(node_cmd + ["-p", "mode:=timer", "-p", f"rate_hz:={timer_hz}",
                                   "-p", "observation_timeout_s:=3600.0"], env)
@@ -136,7 +129,7 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
             driver.wait_for_peer()
             periods = np.diff(driver.listen(observation, timer_cycles)) * 1e6
         finally:
-            _stop(proc)
+            stop_process(proc)
         jitter = np.abs(periods - 1e6 / timer_hz)
         result.update(timer_hz=timer_hz, timer_cycles=timer_cycles, timer_period_p50_us=float(np.median(periods)),
                       timer_jitter_p99_us=float(np.percentile(jitter, 99)))

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -18,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from dmgdp_ros.processes import stop_process
 
 BIN = Path(sys.executable).parent
 
@@ -47,16 +48,6 @@ class ClosedLoopResult:
 
 def _domain_id() -> str:
     return os.environ.get("DMGDP_ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
-
-
-def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, mode: str = "lockstep",
@@ -100,8 +91,8 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
         except KeyboardInterrupt:
             problems.append("interrupted")
         finally:
-            _stop(bridge)
-            _stop(node)
+            stop_process(bridge)
+            stop_process(node)
     records = [json.loads(line) for line in summary_path.read_text().splitlines()] if summary_path.exists() else []
     episodes_done = [r for r in records if r["type"] == "episode"]
     run = next((r for r in records if r["type"] == "run"), {})
