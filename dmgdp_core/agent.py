@@ -53,6 +53,11 @@ class Agent(nn.Module):
     # ------------------------------------------------------------------ Algorithm 1, one iteration
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One gradient step. Returns detached scalar tensors (no host sync here)."""
+        device_type = batch.obs.device.type
+        with torch.autocast(device_type, dtype=torch.bfloat16, enabled=self.config.precision == "bf16"):
+            return self._update(batch)
+
+    def _update(self, batch: Batch) -> dict[str, torch.Tensor]:
         cfg, spec = self.config, self.config.spec
         update_actor = self.step % cfg.policy_delay == 0
         metrics: dict[str, torch.Tensor] = {}

@@ -25,25 +25,43 @@ def synthetic_transitions(obs_dim: int, act_dim: int, size: int = 100_000, episo
 
 
 def bench_train_step(algo: str, obs_dim: int, act_dim: int, batch: int, steps: int = 200, warmup: int = 20,
-                     device: str = "cpu", threads: int = 1, **overrides) -> dict:
+                     device: str = "cpu", threads: int = 1, precisions: tuple[str, ...] = ("fp32",),
+                     rounds: int = 5, **overrides) -> dict:
+    """Gradient steps/s of each precision. The precisions take turns in `rounds` rounds of
+    steps / rounds steps each and the median round counts, so that a load change on a shared machine
+    hits all of them alike and their ratio is meaningful."""
     torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    config = TrainConfig(algo=algo, batch_size=batch, device=device, threads=threads,
-                         steps=steps + warmup, **overrides)
     transitions = synthetic_transitions(obs_dim, act_dim)
     buffer = ReplayBuffer(transitions, Normalizer.fit(transitions.observations), device)
-    agent = Agent(config, obs_dim, act_dim).to(device)
     gen = torch.Generator(device=device).manual_seed(0)
-    for _ in range(warmup):
-        agent.update(buffer.sample(batch, gen))
+    agents = {}
+    for precision in precisions:
+        torch.manual_seed(0)
+        config = TrainConfig(algo=algo, batch_size=batch, device=device, threads=threads,
+                             steps=steps + warmup, precision=precision, **overrides)
+        agents[precision] = Agent(config, obs_dim, act_dim).to(device)
+        _timed_steps(agents[precision], buffer, batch, gen, warmup, device)
+    per_round = max(1, steps // rounds)
+    rates: dict[str, list[float]] = {p: [] for p in precisions}
+    for _ in range(rounds):
+        for precision, agent in agents.items():
+            rates[precision].append(per_round / _timed_steps(agent, buffer, batch, gen, per_round, device))
+    result = {"algo": algo, "obs_dim": obs_dim, "act_dim": act_dim, "batch": batch, "device": device,
+              "threads": threads, "steps": per_round * rounds, "rounds": rounds,
+              "steps_per_s": {p: float(np.median(r)) for p, r in rates.items()},
+              "rounds_steps_per_s": rates}
+    if "fp32" in precisions:
+        result["speedup_vs_fp32"] = {p: result["steps_per_s"][p] / result["steps_per_s"]["fp32"] for p in precisions}
+    return result
+
+
+def _timed_steps(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torch.Generator, n: int, device: str) -> float:
     _sync(device)
     start = time.perf_counter()
-    for _ in range(steps):
+    for _ in range(n):
         agent.update(buffer.sample(batch, gen))
     _sync(device)
-    elapsed = time.perf_counter() - start
-    return {"algo": algo, "obs_dim": obs_dim, "act_dim": act_dim, "batch": batch, "device": device,
-            "threads": threads, "steps": steps, "seconds": elapsed, "steps_per_s": steps / elapsed}
+    return time.perf_counter() - start
 
 
 def _sync(device: str) -> None:
@@ -52,7 +70,11 @@ def _sync(device: str) -> None:
 
 
 def print_bench(result: dict) -> None:
-    print(f"{result['algo']}: {result['steps_per_s']:.1f} gradient steps/s "
-          f"(batch {result['batch']}, obs {result['obs_dim']}, act {result['act_dim']}, "
-          f"{result['threads']} thread(s), {result['device']}, {result['steps']} timed steps)")
+    for precision, rate in result["steps_per_s"].items():
+        speedup = result.get("speedup_vs_fp32", {}).get(precision)
+        print(f"{result['algo']} {precision}: {rate:.1f} gradient steps/s"
+              + (f" ({speedup:.2f}x fp32)" if speedup is not None and precision != "fp32" else "")
+              + f" (batch {result['batch']}, obs {result['obs_dim']}, act {result['act_dim']}, "
+              f"{result['threads']} thread(s), {result['device']}, median of {result['rounds']} rounds, "
+              f"{result['steps']} timed steps)")
     print(json.dumps(result))

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from .config import ALGORITHMS
+from .config import ALGORITHMS, PRECISIONS
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -65,8 +65,9 @@ def _export(args: argparse.Namespace) -> int:
 def _bench_train_step(args: argparse.Namespace) -> int:
     from .bench import bench_train_step, print_bench
 
+    precisions = PRECISIONS if args.precision == "both" else (args.precision,)
     print_bench(bench_train_step(args.algo, args.obs_dim, args.act_dim, args.batch, args.steps,
-                                 device=args.device, threads=args.threads))
+                                 device=args.device, threads=args.threads, precisions=precisions))
     return 0
 
 
@@ -126,13 +127,18 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    from .data import DatasetError
     from .sweep import SweepConfig, run_sweep
 
     config = SweepConfig.load(args.config)
     out = args.out or f"runs/sweeps/{config.name}"
     print(f"sweep {config.name}: {len(config.trials())} trials into {out}"
           + (f" on {args.address}" if args.address else " on a local Ray"))
-    result = run_sweep(config, out, args.address, args.resume)
+    try:
+        result = run_sweep(config, out, args.address, args.resume, command=" ".join(["dmgdp", *sys.argv[1:]]))
+    except DatasetError as exc:
+        print(f"dmgdp sweep: {exc}", file=sys.stderr)
+        return 2
     print(f"{result['trials']} trials, {result['failed']} failed; report: dmgdp report {out}")
     print(json.dumps(result))
     return 0 if result["failed"] == 0 else 1
@@ -141,7 +147,7 @@ def _sweep(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from .report import write_report
 
-    result = write_report(args.sweep_dir, args.title)
+    result = write_report(args.sweep_dir, args.title, out_dir=args.out)
     print(f"wrote {result['report']} ({result['rows']} datasets x {len(result['columns'])} columns, "
           f"{len(result['plots'])} plots)")
     print(json.dumps(result))
@@ -222,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="Markdown + CSV table and plots from a sweep folder")
     p.add_argument("sweep_dir")
     p.add_argument("--title")
+    p.add_argument("--out", help="folder for report.md, report.csv and the plots (default: SWEEP_DIR)")
     p.set_defaults(func=_report)
 
     bench = sub.add_parser("bench", help="benchmarks (last line: one JSON object)")
@@ -234,6 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--precision", default="both", choices=[*PRECISIONS, "both"],
+                   help="both: fp32 and bf16 autocast in alternating rounds of one run (default)")
     p.set_defaults(func=_bench_train_step)
     p = bsub.add_parser("inference", help="per-action latency of an exported model vs torch eager")
     p.add_argument("--model", required=True)

@@ -33,6 +33,9 @@ ALGORITHMS: dict[str, AlgoSpec] = {
 }
 
 
+PRECISIONS = ("fp32", "bf16")
+
+
 @dataclass
 class TrainConfig:
     """Everything that defines a training run. Defaults follow Diffusion-QL (REFERENCE.md s. 2)."""
@@ -43,6 +46,9 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     threads: int = 1  # torch intra-op threads; 1 measured faster and steadier than 2 on this CPU
+    # fp32, or bf16: the update under torch.autocast(bfloat16), so matmuls run in bfloat16 (AMX tiles
+    # on this CPU, tensor cores on a GPU) while weights, optimiser state and losses stay float32.
+    precision: str = "fp32"
     steps: int = 1_000_000  # gradient steps
     batch_size: int = 256
 
@@ -90,6 +96,8 @@ class TrainConfig:
     checkpoint_every: int = 10_000
 
     def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {self.precision!r}; choose one of {PRECISIONS}")
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown algo {self.algo!r}; choose one of {sorted(ALGORITHMS)}")
         positive = ("steps", "batch_size", "hidden_dim", "n_timesteps", "policy_delay",

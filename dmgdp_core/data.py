@@ -133,8 +133,8 @@ def _check_episode(n: int, ep: Episode) -> None:
             raise DatasetError(f"episode {n}: {name} hold NaN or Inf values")
 
 
-def load_dataset(id_or_path: str) -> tuple[Transitions, DatasetInfo]:
-    """A Minari dataset by id (looked up in MINARI_DATASETS_PATH) or by its folder."""
+def open_dataset(id_or_path: str):
+    """The MinariDataset (metadata only, no episodes read), or a DatasetError naming what is missing."""
     import minari
     from minari.dataset.minari_dataset import MinariDataset
 
@@ -151,6 +151,12 @@ def load_dataset(id_or_path: str) -> tuple[Transitions, DatasetInfo]:
                            f"MINARI_DATASETS_PATH={root} or a folder holding data/main_data.hdf5 ({exc})") from None
     except Exception as exc:  # minari raises plain exceptions for corrupt metadata or storage
         raise DatasetError(f"dataset {id_or_path!r} could not be read as a Minari dataset: {exc}") from None
+    return dataset
+
+
+def load_dataset(id_or_path: str) -> tuple[Transitions, DatasetInfo]:
+    """A Minari dataset by id (looked up in MINARI_DATASETS_PATH) or by its folder."""
+    dataset = open_dataset(id_or_path)
     low, high = _action_bounds(id_or_path, dataset)
     if dataset.total_episodes == 0:
         raise DatasetError(f"dataset {id_or_path!r} has no episodes: expected at least one")

@@ -15,9 +15,9 @@ class _MishFunction(torch.autograd.Function):
     """mish(x) = x tanh(softplus(x)), its derivative written out.
 
     aten::mish and its backward were about 40 % of a training step on this CPU (300 us per
-    256 x 256 call, slower than the matmul before it). On CPU float32 tensors the fused C kernel of
-    `native/` does each direction in one pass; elsewhere (CUDA, other dtypes, no compiler) the
-    exp-form below runs, about a quarter of aten's cost on the CPU. With n = e^x (e^x + 2):
+    256 x 256 call, slower than the matmul before it). On CPU float32 and bfloat16 tensors the fused
+    C kernels of `native/` do each direction in one pass; elsewhere (CUDA, other dtypes, no compiler)
+    the exp-form below runs, about a quarter of aten's cost on the CPU. With n = e^x (e^x + 2):
     tanh(softplus(x)) = n / (n + 2), and
     mish'(x) = tanh(softplus(x)) + x sigmoid(x) (1 - tanh(softplus(x))^2).
     Only once differentiable: no second derivative goes through a Mish (the gradient penalty
@@ -26,32 +26,45 @@ class _MishFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        lib = mish_library() if x.device.type == "cpu" and x.dtype == torch.float32 else None
+        lib = mish_library() if x.device.type == "cpu" and x.dtype in _NATIVE_DTYPES else None
         ctx.native = lib is not None
-        if lib is not None:
-            x = x.contiguous()
-            y, e = torch.empty_like(x), torch.empty_like(x)
+        if lib is None:
+            xf = x.float()  # bfloat16 / float16 in, float32 inside: one rounding, as in the C kernel
+            e = xf.clamp(max=20.0).exp_()  # for x > 20, tanh(softplus(x)) is 1.0 in float32
+            n = e.mul_(e + 2.0)
+            tanh_softplus = n.div_(n + 2.0)
+            ctx.save_for_backward(xf, tanh_softplus)
+            return (xf * tanh_softplus).to(x.dtype)
+        x = x.contiguous()
+        y = torch.empty_like(x)
+        if x.dtype == torch.bfloat16:
+            lib.mish_forward_bf16(x.data_ptr(), y.data_ptr(), x.numel())
+            ctx.save_for_backward(x)  # the backward recomputes e^x (cheaper than storing it)
+        else:
+            e = torch.empty_like(x)
             lib.mish_forward(x.data_ptr(), y.data_ptr(), e.data_ptr(), x.numel())
             ctx.save_for_backward(x, e)  # e^x: the backward needs no second exp
-            return y
-        e = x.clamp(max=20.0).exp_()  # for x > 20, tanh(softplus(x)) is 1.0 in float32
-        n = e.mul_(e + 2.0)
-        tanh_softplus = n.div_(n + 2.0)
-        ctx.save_for_backward(x, tanh_softplus)
-        return x * tanh_softplus
+        return y
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        if ctx.native:
-            x, e = ctx.saved_tensors
-            grad, out = grad.contiguous(), torch.empty_like(x)
-            mish_library().mish_backward(x.data_ptr(), e.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
-            return out
-        x, tsp = ctx.saved_tensors
-        x_sigmoid = torch.sigmoid(x).mul_(x)
-        slope = torch.addcmul(torch.ones_like(tsp), tsp, tsp, value=-1.0).mul_(x_sigmoid).add_(tsp)
-        return slope.mul_(grad)
+        if not ctx.native:
+            x, tsp = ctx.saved_tensors
+            x_sigmoid = torch.sigmoid(x).mul_(x)
+            slope = torch.addcmul(torch.ones_like(tsp), tsp, tsp, value=-1.0).mul_(x_sigmoid).add_(tsp)
+            return slope.mul_(grad).to(grad.dtype)
+        x = ctx.saved_tensors[0]
+        grad, out = grad.to(x.dtype).contiguous(), torch.empty_like(x)
+        if x.dtype == torch.bfloat16:
+            mish_library().mish_backward_bf16(x.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
+        else:
+            mish_library().mish_backward(x.data_ptr(), ctx.saved_tensors[1].data_ptr(), grad.data_ptr(),
+                                         out.data_ptr(), x.numel())
+        return out
+
+
+_NATIVE_DTYPES = (torch.float32, torch.bfloat16)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:

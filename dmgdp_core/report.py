@@ -44,8 +44,12 @@ def column_name(run: dict, swept: set[str]) -> str:
     return run["algo"] + (f" ({', '.join(extra)})" if extra else "")
 
 
-def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str = "") -> dict:
+def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str = "",
+                 out_dir: str | Path | None = None) -> dict:
+    """The report of `sweep_dir`, written into `out_dir` (default: the sweep folder itself)."""
     sweep_dir = Path(sweep_dir)
+    out = Path(out_dir) if out_dir is not None else sweep_dir
+    out.mkdir(parents=True, exist_ok=True)
     runs = collect_runs(sweep_dir)
     if not runs:
         raise ValueError(f"{sweep_dir} holds no finished or running trials (no runs/*/config.json)")
@@ -78,17 +82,42 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
              "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *md_rows, ""]
     if missing:
         lines += [f"Not finished (left out): {', '.join(missing)}", ""]
-    plots = _plot_curves(sweep_dir, runs, swept)
+    lines += _sessions_section(sweep_dir)
+    plots = _plot_curves(out, runs, swept)
     if "lam" in swept:
-        plots.append(_plot_lambda(sweep_dir, runs))
+        plots.append(_plot_lambda(out, runs))
     lines += [f"![{p.stem}]({p.name})" for p in plots]
-    (sweep_dir / "report.md").write_text("\n".join(lines) + "\n")
-    with open(sweep_dir / "report.csv", "w", newline="") as f:
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    with open(out / "report.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=["dataset", "column", "mean", "std", "seeds"])
         writer.writeheader()
         writer.writerows(csv_rows)
-    return {"report": str(sweep_dir / "report.md"), "rows": len(md_rows), "columns": columns,
+    return {"report": str(out / "report.md"), "rows": len(md_rows), "columns": columns,
             "plots": [str(p) for p in plots], "unfinished": missing}
+
+
+def _sessions_section(sweep_dir: Path) -> list[str]:
+    """How the sweep was made: one line per driver session recorded by `dmgdp sweep`."""
+    from .sweep import SESSIONS
+
+    path = sweep_dir / SESSIONS
+    if not path.exists():
+        return []
+    sessions = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    lines = ["## How this was made", "", "| started (UTC) | wall time | command | trials (failed) | machine | commit |",
+             "|---|---|---|---|---|---|"]
+    for s in sessions:
+        m = s.get("machine", {})
+        machine = f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, {m.get('memory_gib', '?')} GiB, {m.get('gpus', 0)} GPU"
+        lines.append(f"| {s['started']} | {_duration(s['wall_s'])} | `{s.get('command') or ''}` | "
+                     f"{s.get('trials', '?')} ({s.get('failed', '?')}) | {machine} | {m.get('commit') or ''} |")
+    lines += ["", f"Total driver wall time: {_duration(sum(s['wall_s'] for s in sessions))}.", ""]
+    return lines
+
+
+def _duration(seconds: float) -> str:
+    minutes, secs = divmod(int(round(seconds)), 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min {secs:02d} s" if minutes >= 60 else f"{minutes} min {secs:02d} s"
 
 
 def _plot_curves(sweep_dir: Path, runs: list[dict], swept: set[str]) -> list[Path]:

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 SHIPPED = Path(__file__).parent / "sweeps"
+SESSIONS = "sessions.jsonl"
 
 
 @dataclass
@@ -126,11 +127,77 @@ def _ray_trial(params: dict) -> None:
     tune.report({k: v for k, v in result.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
 
 
+def check_datasets(config: SweepConfig) -> None:
+    """On a local Ray the trials see this machine's datasets: a missing one fails here, once, with
+    the loader's message, instead of every trial failing twice. (A cluster's nodes may hold data the
+    driver does not, so there the trials report it.)"""
+    from .data import open_dataset
+
+    for dataset in config.datasets:
+        open_dataset(dataset)
+
+
+def machine_description() -> dict[str, Any]:
+    """What ran the sweep driver (on a cluster the trials ran elsewhere: see Ray's resources)."""
+    import platform
+
+    import torch
+
+    cpu = next((line.split(":", 1)[1].strip() for line in _read_lines("/proc/cpuinfo")
+                if line.startswith("model name")), platform.processor() or platform.machine())
+    mem_kib = next((int(line.split()[1]) for line in _read_lines("/proc/meminfo") if line.startswith("MemTotal")), 0)
+    return {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(), "memory_gib": round(mem_kib / 2**20, 1),
+            "gpus": torch.cuda.device_count(), "python": platform.python_version(), "torch": torch.__version__,
+            "commit": _git_commit()}
+
+
+def _read_lines(path: str) -> list[str]:
+    try:
+        return Path(path).read_text().splitlines()
+    except OSError:
+        return []
+
+
+def _git_commit() -> str | None:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                             text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=Path(__file__).parent,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (out.stdout.strip() + ("-dirty" if dirty else "")) if out.returncode == 0 else None
+
+
+def record_session(sweep_dir: Path, session: dict[str, Any]) -> None:
+    """Append one driver session (command, times, machine, outcome) to SWEEP_DIR/sessions.jsonl:
+    `dmgdp report` prints them, so a report says how, where and how long it was made."""
+    with open(sweep_dir / SESSIONS, "a") as f:
+        f.write(json.dumps(session) + "\n")
+
+
 def run_sweep(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | None = None,
-              resume: bool = False) -> dict:
+              resume: bool = False, command: str | None = None) -> dict:
+    import datetime
+    import time
+
+    started, clock = datetime.datetime.now(datetime.timezone.utc), time.monotonic()
+    result = _run_tuner(config, sweep_dir, address, resume)
+    record_session(Path(result["sweep_dir"]), {
+        "command": command, "started": started.isoformat(timespec="seconds"),
+        "wall_s": round(time.monotonic() - clock, 1), "address": address or "local", "resume": resume,
+        "machine": machine_description(), **{k: result[k] for k in ("trials", "failed", "restored")}})
+    return result
+
+
+def _run_tuner(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | None, resume: bool) -> dict:
     import ray
     from ray import tune
 
+    if address is None:
+        check_datasets(config)
     sweep_dir = Path(sweep_dir).resolve()
     sweep_dir.mkdir(parents=True, exist_ok=True)
     (sweep_dir / "sweep.json").write_text(json.dumps(config.__dict__, indent=2))

@@ -125,7 +125,9 @@ def test_bench_train_step_prints_json_last(tmp_path):
     proc = run_cli("bench", "train-step", "--algo", "dql", "--obs-dim", "5", "--act-dim", "2", "--batch", "32",
                    "--steps", "5")
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert result["steps_per_s"] > 0 and result["algo"] == "dql"
+    assert result["algo"] == "dql" and set(result["steps_per_s"]) == {"fp32", "bf16"}
+    assert all(rate > 0 for rate in result["steps_per_s"].values())
+    assert result["speedup_vs_fp32"]["fp32"] == 1.0
 
 
 def test_toy_writes_figure1_png_and_json(tmp_path):

@@ -22,12 +22,21 @@ def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
     assert len(SweepConfig.load("table1-cpu-small").trials()) == 8
     assert len(SweepConfig.load("ablations-cpu-small").trials()) == 9
     assert len(SweepConfig.load("table1-paper").trials()) == 15 * 2 * 5
+    assert len(SweepConfig.load("precision-cpu-small").trials()) == 8
     for bad, message in (({**TINY, "algos": ["sac"]}, "unknown algo"), ({**TINY, "grid": {"lr": [1]}}, "not a TrainConfig"),
                          ({**TINY, "epochs": 3}, "unknown keys")):
         path = tmp_path / "bad.yaml"
         path.write_text(yaml.safe_dump(bad))
         with pytest.raises(ValueError, match=message):
             SweepConfig.load(path)
+
+
+def test_a_missing_dataset_stops_a_local_sweep_before_any_trial(tmp_path):
+    config = tmp_path / "missing.yaml"
+    config.write_text(yaml.safe_dump({**TINY, "datasets": ["test/hopper/nowhere-v0"]}))
+    proc = run_cli("sweep", str(config), "--out", str(tmp_path / "sweep"), check=False, env_root=tmp_path)
+    assert proc.returncode == 2 and "test/hopper/nowhere-v0" in proc.stderr and "MINARI_DATASETS_PATH" in proc.stderr
+    assert not (tmp_path / "sweep").exists()
 
 
 def _session_alive(sid: int) -> bool:
@@ -64,8 +73,13 @@ def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_ro
         assert steps == [10, 20, 30, 40], f"{run.name}: a resumed run logs each step once"
     assert killed_at, "the kill came before any checkpoint"
 
-    report = json.loads(run_cli("report", str(out)).stdout.strip().splitlines()[-1])
+    report_dir = tmp_path / "report"
+    report = json.loads(run_cli("report", str(out), "--out", str(report_dir)).stdout.strip().splitlines()[-1])
     assert report["columns"] == ["dmgdp", "dql"] and report["rows"] == 1 and not report["unfinished"]
-    table = (out / "report.md").read_text()
+    table = (report_dir / "report.md").read_text()
     assert "| test/hopper/random-v0 |" in table and "**" in table and "±" in table
+    # the killed driver wrote no session; the resumed one did, with its command and machine
+    sessions = [json.loads(line) for line in (out / "sessions.jsonl").read_text().splitlines()]
+    assert len(sessions) == 1 and sessions[0]["resume"] and sessions[0]["trials"] == 2 and sessions[0]["wall_s"] > 0
+    assert "## How this was made" in table and f"dmgdp sweep {config} --out {out} --resume" in table
     assert all(os.path.getsize(p) > 0 for p in report["plots"])

@@ -52,7 +52,11 @@ def _build() -> ctypes.CDLL:
     lib = ctypes.CDLL(str(target))
     lib.mish_forward.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_size_t]
     lib.mish_backward.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_size_t]
-    lib.mish_forward.restype = lib.mish_backward.restype = None
+    lib.mish_forward_bf16.argtypes = [ctypes.c_void_p] * 2 + [ctypes.c_size_t]
+    lib.mish_backward_bf16.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_size_t]
+    for fn in (lib.mish_forward, lib.mish_backward, lib.mish_forward_bf16, lib.mish_backward_bf16):
+        fn.restype = None
+    lib.mish_bf16_init()
     return lib
 
 

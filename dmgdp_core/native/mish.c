@@ -27,3 +27,50 @@ void mish_backward(const float *restrict x, const float *restrict e_in, const fl
         out[i] = grad[i] * (t + x[i] * s * (1.0f - t * t));
     }
 }
+
+/* bfloat16 in and out (autocast's dtype for the matmuls before and after each Mish). A bfloat16
+ * has 65536 values, so mish(x) and mish'(x) are two tables indexed by x's bits, filled once by
+ * mish_bf16_init with the float formulas above: one gather per element instead of an exp and two
+ * divisions, and the same values the float kernel would give before rounding to bfloat16. */
+#include <stdint.h>
+#include <string.h>
+
+static uint16_t mish_bf16_table[65536];
+static float mish_slope_bf16_table[65536];
+
+static inline float bf16_to_float(uint16_t h) {
+    uint32_t bits = (uint32_t)h << 16;
+    float f;
+    memcpy(&f, &bits, sizeof f);
+    return f;
+}
+
+static inline uint16_t float_to_bf16(float f) {  /* round to nearest even; NaN stays NaN */
+    uint32_t bits;
+    memcpy(&bits, &f, sizeof bits);
+    if ((bits & 0x7fffffffu) > 0x7f800000u)
+        return (uint16_t)((bits >> 16) | 0x0040u);
+    return (uint16_t)((bits + 0x7fffu + ((bits >> 16) & 1u)) >> 16);
+}
+
+void mish_bf16_init(void) {
+    for (uint32_t h = 0; h < 65536; ++h) {
+        float x = bf16_to_float((uint16_t)h), e, y, slope;
+        mish_forward(&x, &y, &e, 1);
+        float one = 1.0f;
+        mish_backward(&x, &e, &one, &slope, 1);
+        mish_bf16_table[h] = float_to_bf16(y);
+        mish_slope_bf16_table[h] = slope;
+    }
+}
+
+void mish_forward_bf16(const uint16_t *restrict x, uint16_t *restrict y, size_t n) {
+    for (size_t i = 0; i < n; ++i)
+        y[i] = mish_bf16_table[x[i]];
+}
+
+void mish_backward_bf16(const uint16_t *restrict x, const uint16_t *restrict grad, uint16_t *restrict out,
+                        size_t n) {
+    for (size_t i = 0; i < n; ++i)
+        out[i] = float_to_bf16(bf16_to_float(grad[i]) * mish_slope_bf16_table[x[i]]);
+}
