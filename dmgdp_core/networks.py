@@ -37,13 +37,9 @@ class _MishFunction(torch.autograd.Function):
             return (xf * tanh_softplus).to(x.dtype)
         x = x.contiguous()
         y = torch.empty_like(x)
-        if x.dtype == torch.bfloat16:
-            lib.mish_forward_bf16(x.data_ptr(), y.data_ptr(), x.numel())
-            ctx.save_for_backward(x)  # the backward recomputes e^x (cheaper than storing it)
-        else:
-            e = torch.empty_like(x)
-            lib.mish_forward(x.data_ptr(), y.data_ptr(), e.data_ptr(), x.numel())
-            ctx.save_for_backward(x, e)  # e^x: the backward needs no second exp
+        (lib.mish_forward_bf16 if x.dtype == torch.bfloat16 else lib.mish_forward)(x.data_ptr(), y.data_ptr(), x.numel())
+        # Only x is kept: the backward recomputes e^x, cheaper than writing and reading a second array.
+        ctx.save_for_backward(x)
         return y
 
     @staticmethod
@@ -54,13 +50,11 @@ class _MishFunction(torch.autograd.Function):
             x_sigmoid = torch.sigmoid(x).mul_(x)
             slope = torch.addcmul(torch.ones_like(tsp), tsp, tsp, value=-1.0).mul_(x_sigmoid).add_(tsp)
             return slope.mul_(grad).to(grad.dtype)
-        x = ctx.saved_tensors[0]
+        (x,) = ctx.saved_tensors
         grad, out = grad.to(x.dtype).contiguous(), torch.empty_like(x)
-        if x.dtype == torch.bfloat16:
-            mish_library().mish_backward_bf16(x.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
-        else:
-            mish_library().mish_backward(x.data_ptr(), ctx.saved_tensors[1].data_ptr(), grad.data_ptr(),
-                                         out.data_ptr(), x.numel())
+        lib = mish_library()
+        (lib.mish_backward_bf16 if x.dtype == torch.bfloat16 else lib.mish_backward)(
+            x.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
         return out
 
 

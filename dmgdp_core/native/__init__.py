@@ -50,11 +50,9 @@ def _build() -> ctypes.CDLL:
             if os.path.exists(tmp):
                 os.unlink(tmp)
     lib = ctypes.CDLL(str(target))
-    lib.mish_forward.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_size_t]
-    lib.mish_backward.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_size_t]
-    lib.mish_forward_bf16.argtypes = [ctypes.c_void_p] * 2 + [ctypes.c_size_t]
-    lib.mish_backward_bf16.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_size_t]
-    for fn in (lib.mish_forward, lib.mish_backward, lib.mish_forward_bf16, lib.mish_backward_bf16):
+    for fn, pointers in ((lib.mish_forward, 2), (lib.mish_backward, 3), (lib.mish_forward_bf16, 2),
+                         (lib.mish_backward_bf16, 3)):
+        fn.argtypes = [ctypes.c_void_p] * pointers + [ctypes.c_size_t]
         fn.restype = None
     lib.mish_bf16_init()
     return lib

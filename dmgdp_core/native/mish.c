@@ -1,26 +1,24 @@
 /* Mish and its derivative, one pass over memory each, vectorised by the compiler (libmvec expf).
  *
  * forward:  e = exp(min(x, 20)), n = e (e + 2), tanh(softplus(x)) = n / (n + 2), y = x * n / (n + 2)
- * backward: with the saved e: sigmoid(x) = e / (1 + e),
- *           dy/dx = tanh(softplus(x)) + x sigmoid(x) (1 - tanh(softplus(x))^2)
+ * backward: e again (recomputed from x: an exp is cheaper than writing and reading a saved array),
+ *           sigmoid(x) = e / (1 + e), dy/dx = tanh(softplus(x)) + x sigmoid(x) (1 - tanh(softplus(x))^2)
  * For x > 20, tanh(softplus(x)) and sigmoid(x) are 1.0 in float32, which the clamp keeps exact.
  */
 #include <math.h>
 #include <stddef.h>
 
-void mish_forward(const float *restrict x, float *restrict y, float *restrict e_out, size_t n) {
+void mish_forward(const float *restrict x, float *restrict y, size_t n) {
     for (size_t i = 0; i < n; ++i) {
         float e = expf(fminf(x[i], 20.0f));
         float m = e * (e + 2.0f);
-        e_out[i] = e;
         y[i] = x[i] * (m / (m + 2.0f));
     }
 }
 
-void mish_backward(const float *restrict x, const float *restrict e_in, const float *restrict grad,
-                   float *restrict out, size_t n) {
+void mish_backward(const float *restrict x, const float *restrict grad, float *restrict out, size_t n) {
     for (size_t i = 0; i < n; ++i) {
-        float e = e_in[i];
+        float e = expf(fminf(x[i], 20.0f));
         float m = e * (e + 2.0f);
         float t = m / (m + 2.0f);
         float s = e / (1.0f + e);
@@ -55,10 +53,9 @@ static inline uint16_t float_to_bf16(float f) {  /* round to nearest even; NaN s
 
 void mish_bf16_init(void) {
     for (uint32_t h = 0; h < 65536; ++h) {
-        float x = bf16_to_float((uint16_t)h), e, y, slope;
-        mish_forward(&x, &y, &e, 1);
-        float one = 1.0f;
-        mish_backward(&x, &e, &one, &slope, 1);
+        float x = bf16_to_float((uint16_t)h), y, slope, one = 1.0f;
+        mish_forward(&x, &y, 1);
+        mish_backward(&x, &one, &slope, 1);
         mish_bf16_table[h] = float_to_bf16(y);
         mish_slope_bf16_table[h] = slope;
     }
