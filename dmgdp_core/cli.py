@@ -147,7 +147,8 @@ def _sweep(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from .report import write_report
 
-    result = write_report(args.sweep_dir, args.title, out_dir=args.out)
+    notes = open(args.notes).read().strip() + "\n" if args.notes else ""
+    result = write_report(args.sweep_dir, args.title, preamble=notes, out_dir=args.out)
     print(f"wrote {result['report']} ({result['rows']} datasets x {len(result['columns'])} columns, "
           f"{len(result['plots'])} plots)")
     print(json.dumps(result))
@@ -229,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("sweep_dir")
     p.add_argument("--title")
     p.add_argument("--out", help="folder for report.md, report.csv and the plots (default: SWEEP_DIR)")
+    p.add_argument("--notes", help="a Markdown file printed under the title (what to read into the numbers)")
     p.set_defaults(func=_report)
 
     bench = sub.add_parser("bench", help="benchmarks (last line: one JSON object)")

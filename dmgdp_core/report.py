@@ -77,7 +77,7 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
             csv_rows.append({"dataset": dataset, "column": c, "mean": f"{np.mean(scores):.3f}",
                              "std": f"{np.std(scores):.3f}", "seeds": len(scores)})
         md_rows.append(f"| {dataset} | " + " | ".join(cells) + " |")
-    lines = [f"# {title or sweep.get('name', sweep_dir.name)}", "", preamble,
+    lines = [f"# {title or sweep.get('name', sweep_dir.name)}", "", preamble, _setup_line(sweep, runs), "",
              "Final D4RL-normalised score, mean ± std over seeds (n per cell in report.csv); best per row in bold.", "",
              "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *md_rows, ""]
     if missing:
@@ -94,6 +94,16 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
         writer.writerows(csv_rows)
     return {"report": str(out / "report.md"), "rows": len(md_rows), "columns": columns,
             "plots": [str(p) for p in plots], "unfinished": missing}
+
+
+def _setup_line(sweep: dict, runs: list[dict]) -> str:
+    """What a cell is: the budget, the evaluation protocol and the settings shared by every trial."""
+    config = runs[0]["config"]
+    fixed = ", ".join(f"{k}={v}" for k, v in sorted(sweep.get("set", {}).items()))
+    return (f"Each trial: {config['steps']} gradient steps, then {config['eval_episodes']} evaluation episodes with "
+            f"K = {config['eval_candidates']} candidate actions; seeds {sweep.get('seeds', sorted({r['seed'] for r in runs}))}"
+            + (f"; grid {sweep['grid']}" if sweep.get("grid") else "") + (f"; fixed {fixed}" if fixed else "")
+            + ". Every other setting is the `TrainConfig` preset of the dataset (each run's config.json).")
 
 
 def _sessions_section(sweep_dir: Path) -> list[str]:

@@ -73,11 +73,13 @@ def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_ro
         assert steps == [10, 20, 30, 40], f"{run.name}: a resumed run logs each step once"
     assert killed_at, "the kill came before any checkpoint"
 
-    report_dir = tmp_path / "report"
-    report = json.loads(run_cli("report", str(out), "--out", str(report_dir)).stdout.strip().splitlines()[-1])
+    report_dir, notes = tmp_path / "report", tmp_path / "notes.md"
+    notes.write_text("Read these numbers as a smoke test.\n")
+    report = json.loads(run_cli("report", str(out), "--out", str(report_dir), "--notes", str(notes)).stdout.strip().splitlines()[-1])
     assert report["columns"] == ["dmgdp", "dql"] and report["rows"] == 1 and not report["unfinished"]
     table = (report_dir / "report.md").read_text()
     assert "| test/hopper/random-v0 |" in table and "**" in table and "±" in table
+    assert "Read these numbers as a smoke test." in table and "Each trial: 40 gradient steps, then 1 evaluation" in table
     # the killed driver wrote no session; the resumed one did, with its command and machine
     sessions = [json.loads(line) for line in (out / "sessions.jsonl").read_text().splitlines()]
     assert len(sessions) == 1 and sessions[0]["resume"] and sessions[0]["trials"] == 2 and sessions[0]["wall_s"] > 0
