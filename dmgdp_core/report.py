@@ -138,7 +138,7 @@ def _plot_curves(sweep_dir: Path, runs: list[dict], swept: set[str]) -> list[Pat
 
     paths = []
     for dataset in sorted({r["dataset"] for r in runs}):
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = plt.subplots(figsize=(8, 4))
         groups: dict[str, list[list[tuple[int, float]]]] = defaultdict(list)
         for run in runs:
             if run["dataset"] == dataset and run["curve"]:
@@ -147,14 +147,14 @@ def _plot_curves(sweep_dir: Path, runs: list[dict], swept: set[str]) -> list[Pat
             steps = sorted({s for c in curves for s, _ in c})
             values = [[dict(c).get(s, np.nan) for s in steps] for c in curves]
             mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
-            ax.plot(steps, mean, label=name)
+            ax.plot(steps, mean, marker="o", markersize=3, label=name)  # markers: evaluations are sparse
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
         ax.set(xlabel="gradient steps", ylabel="normalised score", title=dataset)
-        ax.legend()
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # beside the axes, off the curves
         ax.grid(alpha=0.3)
         path = sweep_dir / f"curves_{dataset.replace('/', '_')}.png"
         fig.tight_layout()
-        fig.savefig(path, dpi=120)
+        fig.savefig(path, dpi=120, bbox_inches="tight")
         plt.close(fig)
         paths.append(path)
     return paths
@@ -173,6 +173,9 @@ def _plot_lambda(sweep_dir: Path, runs: list[dict]) -> Path:
         ax.errorbar(lams, [np.mean(by_lam[x]) for x in lams], [np.std(by_lam[x]) for x in lams], marker="o",
                     capsize=3, label=f"{algo} {dataset}")
     ax.set(xscale="log", xlabel="lambda", ylabel="normalised score", title="score against lambda (Figure 2)")
+    lams = sorted({r["lam"] for r in runs})
+    ax.set_xticks(lams, [f"{x:g}" for x in lams])  # the swept values, not log-scale decades
+    ax.minorticks_off()
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     path = sweep_dir / "lambda.png"
