@@ -26,7 +26,7 @@ def synthetic_transitions(obs_dim: int, act_dim: int, size: int = 100_000, episo
 
 def bench_train_step(algo: str, obs_dim: int, act_dim: int, batch: int, steps: int = 200, warmup: int = 20,
                      device: str = "cpu", threads: int = 1, precisions: tuple[str, ...] = ("fp32",),
-                     rounds: int = 5, **overrides) -> dict:
+                     rounds: int = 5, profile: bool = False, **overrides) -> dict:
     """Gradient steps/s of each precision. The precisions take turns in `rounds` rounds of
     steps / rounds steps each and the median round counts, so that a load change on a shared machine
     hits all of them alike and their ratio is meaningful."""
@@ -50,9 +50,37 @@ def bench_train_step(algo: str, obs_dim: int, act_dim: int, batch: int, steps: i
               "threads": threads, "steps": per_round * rounds, "rounds": rounds,
               "steps_per_s": {p: float(np.median(r)) for p, r in rates.items()},
               "rounds_steps_per_s": rates}
+    if profile:
+        result["profile"] = {p: profile_train_step(agent, buffer, batch, gen) for p, agent in agents.items()}
     if "fp32" in precisions:
         result["speedup_vs_fp32"] = {p: result["steps_per_s"][p] / result["steps_per_s"]["fp32"] for p in precisions}
     return result
+
+
+# Where a step's time goes, by aten op (self CPU time): the groups printed by --profile.
+PROFILE_GROUPS = {
+    "matmul": ("aten::mm", "aten::addmm", "aten::bmm"),
+    "mish": ("_MishFunction", "_MishFunctionBackward"),
+    "casts and copies": ("aten::copy_", "aten::_to_copy", "aten::to"),
+    "optimiser and targets": ("Optimizer.step#Adam.step", "aten::_foreach_lerp_", "aten::lerp_", "aten::addcdiv_",
+                              "aten::_foreach_addcdiv_", "aten::_foreach_mul_", "aten::_foreach_add_",
+                              "aten::_foreach_sqrt", "aten::_foreach_addcmul_", "aten::_foreach_div_"),
+}
+
+
+def profile_train_step(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torch.Generator, steps: int = 20) -> dict:
+    """Self CPU time per step of each PROFILE_GROUPS group, the rest as 'other', and the top ops."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(steps):
+            agent.update(buffer.sample(batch, gen))
+    events = [(e.key, e.self_cpu_time_total / steps / 1e3) for e in prof.key_averages()]
+    total = sum(ms for _, ms in events)
+    groups = {name: sum(ms for key, ms in events if key in keys) for name, keys in PROFILE_GROUPS.items()}
+    groups["other"] = total - sum(groups.values())
+    top = sorted(events, key=lambda e: -e[1])[:8]
+    return {"ms_per_step": total, "groups_ms": groups, "top_ops_ms": dict(top)}
 
 
 def _timed_steps(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torch.Generator, n: int, device: str) -> float:
@@ -77,4 +105,8 @@ def print_bench(result: dict) -> None:
               + f" (batch {result['batch']}, obs {result['obs_dim']}, act {result['act_dim']}, "
               f"{result['threads']} thread(s), {result['device']}, median of {result['rounds']} rounds, "
               f"{result['steps']} timed steps)")
+    for precision, prof in result.get("profile", {}).items():
+        print(f"{precision} profile, {prof['ms_per_step']:.1f} ms of op time per step (profiler on): "
+              + ", ".join(f"{name} {ms:.1f} ms ({ms / prof['ms_per_step']:.0%})" for name, ms in prof["groups_ms"].items()))
+        print("  top ops: " + ", ".join(f"{op} {ms:.2f} ms" for op, ms in prof["top_ops_ms"].items()))
     print(json.dumps(result))

@@ -67,7 +67,8 @@ def _bench_train_step(args: argparse.Namespace) -> int:
 
     precisions = PRECISIONS if args.precision == "both" else (args.precision,)
     print_bench(bench_train_step(args.algo, args.obs_dim, args.act_dim, args.batch, args.steps,
-                                 device=args.device, threads=args.threads, precisions=precisions))
+                                 device=args.device, threads=args.threads, precisions=precisions,
+                                 profile=args.profile))
     return 0
 
 
@@ -245,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--precision", default="both", choices=[*PRECISIONS, "both"],
                    help="both: fp32 and bf16 autocast in alternating rounds of one run (default)")
+    p.add_argument("--profile", action="store_true", help="also print where a step's time goes, by op group")
     p.set_defaults(func=_bench_train_step)
     p = bsub.add_parser("inference", help="per-action latency of an exported model vs torch eager")
     p.add_argument("--model", required=True)

@@ -45,7 +45,9 @@ class TrainConfig:
     algo: str = "dmgdp"  # one of ALGORITHMS
     seed: int = 0
     device: str = "cpu"
-    threads: int = 1  # torch intra-op threads; 1 measured faster and steadier than 2 on this CPU
+    # torch intra-op threads. 2 run one job 1.3x faster on this 2-core CPU, but two 1-thread jobs (a
+    # sweep) do 1.5x the work of one 2-thread job (README, "Training speed and bf16").
+    threads: int = 1
     # fp32, or bf16: the update under torch.autocast(bfloat16), so matmuls run in bfloat16 (AMX tiles
     # on this CPU, tensor cores on a GPU) while weights, optimiser state and losses stay float32.
     precision: str = "fp32"
