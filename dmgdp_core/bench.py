@@ -80,7 +80,44 @@ def profile_train_step(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torc
     groups = {name: sum(ms for key, ms in events if key in keys) for name, keys in PROFILE_GROUPS.items()}
     groups["other"] = total - sum(groups.values())
     top = sorted(events, key=lambda e: -e[1])[:8]
-    return {"ms_per_step": total, "groups_ms": groups, "top_ops_ms": dict(top)}
+    gflop = matmul_gflop_per_step(agent, buffer, batch, gen)
+    peak = matmul_peak_gflops(agent.config.hidden_dim, torch.bfloat16 if agent.config.precision == "bf16" else torch.float32)
+    return {"ms_per_step": total, "groups_ms": groups, "top_ops_ms": dict(top), "matmul_gflop_per_step": gflop,
+            "matmul_peak_gflops": peak, "matmul_bound_steps_per_s": peak / gflop}
+
+
+def matmul_gflop_per_step(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torch.Generator) -> float:
+    """Multiply-add FLOPs of every mm / addmm / bmm in an actor step and a critic-only step, averaged
+    (the actor is updated every other step), counted at the dispatcher."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    aten = torch.ops.aten
+
+    class MatmulFlops(TorchDispatchMode):
+        flops = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func in (aten.mm.default, aten.addmm.default, aten.bmm.default):
+                a, b = args[-2], args[-1]
+                self.flops += 2 * a.shape[-2] * a.shape[-1] * b.shape[-1] * (a.shape[0] if a.dim() == 3 else 1)
+            return func(*args, **(kwargs or {}))
+
+    counter = MatmulFlops()
+    with counter:
+        for _ in range(agent.config.policy_delay):
+            agent.update(buffer.sample(batch, gen))
+    return counter.flops / agent.config.policy_delay / 1e9
+
+
+def matmul_peak_gflops(width: int, dtype: torch.dtype, iters: int = 500) -> float:
+    """This machine's rate for one width x width x width matmul, now: the ceiling for a step's matmuls."""
+    x, w = torch.randn(width, width, dtype=dtype), torch.randn(width, width, dtype=dtype)
+    for _ in range(20):
+        x @ w
+    start = time.perf_counter()
+    for _ in range(iters):
+        x @ w
+    return 2 * width ** 3 * iters / (time.perf_counter() - start) / 1e9
 
 
 def _timed_steps(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torch.Generator, n: int, device: str) -> float:
@@ -109,4 +146,6 @@ def print_bench(result: dict) -> None:
         print(f"{precision} profile, {prof['ms_per_step']:.1f} ms of op time per step (profiler on): "
               + ", ".join(f"{name} {ms:.1f} ms ({ms / prof['ms_per_step']:.0%})" for name, ms in prof["groups_ms"].items()))
         print("  top ops: " + ", ".join(f"{op} {ms:.2f} ms" for op, ms in prof["top_ops_ms"].items()))
+        print(f"  matmuls: {prof['matmul_gflop_per_step']:.2f} GFLOP per step; at the {prof['matmul_peak_gflops']:.0f} GFLOP/s "
+              f"of one {precision} 256^3 matmul here they alone allow at most {prof['matmul_bound_steps_per_s']:.0f} steps/s")
     print(json.dumps(result))
