@@ -81,7 +81,8 @@ def profile_train_step(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torc
     groups["other"] = total - sum(groups.values())
     top = sorted(events, key=lambda e: -e[1])[:8]
     gflop = matmul_gflop_per_step(agent, buffer, batch, gen)
-    peak = matmul_peak_gflops(agent.config.hidden_dim, torch.bfloat16 if agent.config.precision == "bf16" else torch.float32)
+    peak = matmul_peak_gflops(agent.config.hidden_dim, torch.bfloat16 if agent.config.precision == "bf16" else torch.float32,
+                              agent.config.device)
     return {"ms_per_step": total, "groups_ms": groups, "top_ops_ms": dict(top), "matmul_gflop_per_step": gflop,
             "matmul_peak_gflops": peak, "matmul_bound_steps_per_s": peak / gflop}
 
@@ -109,14 +110,16 @@ def matmul_gflop_per_step(agent: Agent, buffer: ReplayBuffer, batch: int, gen: t
     return counter.flops / agent.config.policy_delay / 1e9
 
 
-def matmul_peak_gflops(width: int, dtype: torch.dtype, iters: int = 500) -> float:
+def matmul_peak_gflops(width: int, dtype: torch.dtype, device: str = "cpu", iters: int = 500) -> float:
     """This machine's rate for one width x width x width matmul, now: the ceiling for a step's matmuls."""
-    x, w = torch.randn(width, width, dtype=dtype), torch.randn(width, width, dtype=dtype)
+    x, w = (torch.randn(width, width, dtype=dtype, device=device) for _ in range(2))
     for _ in range(20):
         x @ w
+    _sync(device)
     start = time.perf_counter()
     for _ in range(iters):
         x @ w
+    _sync(device)
     return 2 * width ** 3 * iters / (time.perf_counter() - start) / 1e9
 
 

@@ -130,7 +130,7 @@ def _duration(seconds: float) -> str:
     return f"{minutes // 60} h {minutes % 60:02d} min {secs:02d} s" if minutes >= 60 else f"{minutes} min {secs:02d} s"
 
 
-def _plot_curves(sweep_dir: Path, runs: list[dict], swept: set[str]) -> list[Path]:
+def _plot_curves(out: Path, runs: list[dict], swept: set[str]) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -152,7 +152,7 @@ def _plot_curves(sweep_dir: Path, runs: list[dict], swept: set[str]) -> list[Pat
         ax.set(xlabel="gradient steps", ylabel="normalised score", title=dataset)
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # beside the axes, off the curves
         ax.grid(alpha=0.3)
-        path = sweep_dir / f"curves_{dataset.replace('/', '_')}.png"
+        path = out / f"curves_{dataset.replace('/', '_')}.png"
         fig.tight_layout()
         fig.savefig(path, dpi=120, bbox_inches="tight")
         plt.close(fig)
@@ -160,7 +160,7 @@ def _plot_curves(sweep_dir: Path, runs: list[dict], swept: set[str]) -> list[Pat
     return paths
 
 
-def _plot_lambda(sweep_dir: Path, runs: list[dict]) -> Path:
+def _plot_lambda(out: Path, runs: list[dict]) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -178,7 +178,7 @@ def _plot_lambda(sweep_dir: Path, runs: list[dict]) -> Path:
     ax.minorticks_off()
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    path = sweep_dir / "lambda.png"
+    path = out / "lambda.png"
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
