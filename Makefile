@@ -5,7 +5,8 @@ STAMP   := $(VENV)/.installed-stamp
 DATASETS ?= $(abspath ../shared/datasets)
 
 export MINARI_DATASETS_PATH ?= $(DATASETS)
-# One torch thread: faster and steadier than two on the shared 2-core machine (see README).
+# One torch thread per process: tests, benchmarks and sweep trials run processes side by side on
+# the 2 cores (two 1-thread jobs do more work than one 2-thread job; README, "Training speed and bf16").
 export OMP_NUM_THREADS ?= 1
 
 MODEL ?= models/halfcheetah-medium-dmgdp.onnx

@@ -32,6 +32,11 @@ SHIPPED = Path(__file__).parent / "sweeps"
 SESSIONS = "sessions.jsonl"
 
 
+def shipped_sweeps() -> list[str]:
+    """The names of the configs in dmgdp_core/sweeps/."""
+    return sorted(p.stem for p in SHIPPED.glob("*.yaml"))
+
+
 @dataclass
 class SweepConfig:
     name: str
@@ -54,7 +59,7 @@ class SweepConfig:
         if not path.exists() and (SHIPPED / f"{path_or_name}.yaml").exists():
             path = SHIPPED / f"{path_or_name}.yaml"
         if not path.is_file():
-            raise ValueError(f"sweep config {path_or_name} not found (shipped: {sorted(p.stem for p in SHIPPED.glob('*.yaml'))})")
+            raise ValueError(f"sweep config {path_or_name} not found (shipped: {shipped_sweeps()})")
         values = yaml.safe_load(path.read_text()) or {}
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(values) - known)
@@ -121,9 +126,9 @@ def _scores(summary: dict) -> dict:
 def _ray_trial(params: dict) -> None:
     from ray import tune
 
-    train_trial(params["point"], params["sweep_dir"], params["steps"], params["fixed"], report=tune.report)
+    final = train_trial(params["point"], params["sweep_dir"], params["steps"], params["fixed"], report=tune.report)
     # a last report so Tune records the finished trial's final score
-    result = json.loads((Path(params["sweep_dir"]) / "runs" / trial_name(params["point"]) / "result.json").read_text())
+    result = {**final, "seed": params["point"]["seed"]}
     tune.report({k: v for k, v in result.items() if isinstance(v, (int, float)) and not isinstance(v, bool)})
 
 

@@ -157,9 +157,9 @@ def bench_closed_loop(model: str | Path, env_id: str | None = None, episodes: in
     lockstep = run_closed_loop(model, env_id, episodes, "lockstep", seed, echo=quiet).summary()
     realtime = run_closed_loop(model, env_id, realtime_episodes, "realtime", seed, rate_hz=rate_hz,
                                echo=quiet).summary()
-    steps = sum(realtime["lengths"])
     if not (lockstep["ok"] and realtime["ok"]):
         raise ClosedLoopError(f"closed loop failed: {lockstep['problems'] + realtime['problems']}")
+    steps = sum(realtime["lengths"])
     return {"model": str(model), "env_id": lockstep["env_id"],
             "in_process_steps_per_s": in_process["steps_per_s"], "lockstep_steps_per_s": lockstep["steps_per_s"],
             "lockstep_over_in_process": lockstep["steps_per_s"] / in_process["steps_per_s"],
@@ -167,8 +167,7 @@ def bench_closed_loop(model: str | Path, env_id: str | None = None, episodes: in
             "lockstep_rtt_p50_us": lockstep["rtt_p50_us"], "lockstep_rtt_p99_us": lockstep["rtt_p99_us"],
             "realtime_rate_hz": rate_hz or None, "realtime_steps_per_s": realtime["steps_per_s"],
             "realtime_steps": steps, "realtime_missed": realtime["missed"],
-            "realtime_missed_fraction": realtime["missed"] / steps if steps else None,
-            "ok": lockstep["ok"] and realtime["ok"]}
+            "realtime_missed_fraction": realtime["missed"] / steps if steps else None}
 
 
 def print_bench_closed_loop(r: dict, echo=print) -> None:
