@@ -62,6 +62,15 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _upgrade_checkpoint(args: argparse.Namespace) -> int:
+    from .checkpoint import upgrade_checkpoint
+
+    print(f"warning: {args.checkpoint} is unpickled in full to convert it, which runs any code it holds; "
+          "convert only files you made yourself", file=sys.stderr)
+    print(f"wrote {upgrade_checkpoint(args.checkpoint, args.out)} (checkpoint format 2, reads with weights_only=True)")
+    return 0
+
+
 def _bench_train_step(args: argparse.Namespace) -> int:
     from .bench import bench_train_step, print_bench
 
@@ -198,6 +207,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verify", action="store_true", help="compare with torch first (max |diff| <= 1e-5)")
     p.set_defaults(func=_export)
 
+    p = sub.add_parser("upgrade-checkpoint", help="convert a format-1 checkpoint (pickled numpy state) to the "
+                       "safe format 2; it unpickles the file, so only for files you trust")
+    p.add_argument("checkpoint")
+    p.add_argument("--out", help="write here instead of replacing the file (atomically)")
+    p.set_defaults(func=_upgrade_checkpoint)
+
     p = sub.add_parser("collect", help="record a Minari dataset from an ONNX model or random actions")
     p.add_argument("--env", required=True, help="Gymnasium env id, e.g. Hopper-v5")
     p.add_argument("--dataset-id", required=True, help="Minari id, e.g. mine/hopper/expert-v0")
@@ -252,7 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_bench_train_step)
     p = bsub.add_parser("inference", help="per-action latency of an exported model vs torch eager")
     p.add_argument("--model", required=True)
-    p.add_argument("--checkpoint", help="default: the checkpoint the model was exported from")
+    p.add_argument("--checkpoint", required=True,
+                   help="the checkpoint the model was exported from (its sha256 must match the model's metadata)")
     p.add_argument("--iters", type=int, default=2000)
     p.set_defaults(func=_bench_inference)
     p = bsub.add_parser("ros", help="policy node round trip over DDS vs an rclpy echo node; timer jitter")

@@ -168,7 +168,9 @@ class Trainer:
         save_checkpoint(self.ckpt_path, {
             "config": self.config.to_dict(), "agent": self.agent.training_state(), "step": step,
             "normalizer": self.normalizer.to_dict(), "dataset": self.info.to_dict(),
-            "rng": rng_state(self.sampler), "eval": self.last_eval,
+            "rng": rng_state(self.sampler),
+            # plain floats and lists (a return can be a numpy scalar, which a safe load refuses)
+            "eval": json.loads(json.dumps(self.last_eval, default=float)),
         })
 
     def plot(self) -> None:

@@ -42,7 +42,6 @@ META_ENV_ID = "dmgdp.env_id"
 META_TRAINING_STEPS = "dmgdp.training_steps"
 META_EVAL_SCORE = "dmgdp.eval_normalized_score"
 META_CHECKPOINT_SHA256 = "dmgdp.checkpoint_sha256"
-META_CHECKPOINT_PATH = "dmgdp.checkpoint_path"  # where it was exported from (benchmarks compare with it)
 META_CONFIG = "dmgdp.config"
 META_MAX_EPISODE_STEPS = "dmgdp.max_episode_steps"  # the time limit the training data was recorded with
 META_REF_SCORES = "dmgdp.ref_scores"  # JSON [random, expert] returns for the normalised score

@@ -247,7 +247,6 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
         C.META_ENV_ID: info.get("env_id") or "", C.META_TRAINING_STEPS: str(payload["step"]),
         C.META_EVAL_SCORE: str(eval_summary.get("normalized_score_mean", "")),
         C.META_CHECKPOINT_SHA256: hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
-        C.META_CHECKPOINT_PATH: str(Path(checkpoint).resolve()),
         C.META_CONFIG: json.dumps(payload["config"]),
         C.META_MAX_EPISODE_STEPS: str(info.get("max_episode_steps") or ""),
         C.META_REF_SCORES: json.dumps(reference_scores(info.get("env_id"), info.get("ref_min_score"),
@@ -287,7 +286,7 @@ def verify_model(model_bytes: bytes, agent, normalizer, info, candidates: int, s
     return float(np.abs(got[0] - want[0]).max())
 
 
-def bench_inference(model: str | Path, checkpoint: str | Path | None = None, iters: int = 2000,
+def bench_inference(model: str | Path, checkpoint: str | Path, iters: int = 2000,
                     warmup: int = 200) -> dict:
     """Per-action latency at batch 1, one thread: the ONNX runtime and the same checkpoint in torch eager."""
     import time
@@ -296,9 +295,13 @@ def bench_inference(model: str | Path, checkpoint: str | Path | None = None, ite
 
     torch.set_num_threads(1)
     runtime = PolicyRuntime(model, seed=0, threads=1)
-    checkpoint = checkpoint or runtime.metadata.get(C.META_CHECKPOINT_PATH)
-    if not checkpoint or not Path(checkpoint).is_file():
-        raise ExportError(f"no checkpoint for {model}: pass --checkpoint (the exported path {checkpoint!r} is gone)")
+    # The model names its checkpoint by hash only: a file path in a model would be a file that gets loaded.
+    if not Path(checkpoint).is_file():
+        raise ExportError(f"checkpoint {checkpoint} does not exist")
+    digest = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
+    if digest != runtime.metadata.get(C.META_CHECKPOINT_SHA256):
+        raise ExportError(f"{model} was not exported from {checkpoint}: sha256 {digest[:12]} != "
+                          f"{runtime.metadata.get(C.META_CHECKPOINT_SHA256, '')[:12]} in the model's metadata")
     agent, payload = agent_from_checkpoint(checkpoint)
     agent.eval()
     norm, info = Normalizer.from_dict(payload["normalizer"]), payload["dataset"]

@@ -104,7 +104,7 @@ def test_export_cli_verifies(checkpoint, tmp_path):
 def test_bench_inference_prints_json_last(checkpoint, tmp_path):
     model = tmp_path / "b.onnx"
     export_checkpoint(checkpoint, model, candidates=2)
-    proc = run_cli("bench", "inference", "--model", str(model), "--iters", "50")
+    proc = run_cli("bench", "inference", "--model", str(model), "--checkpoint", str(checkpoint), "--iters", "50")
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert {"onnx_p50_us", "onnx_p99_us", "torch_p50_us", "speedup"} <= set(result)
     assert result["onnx_p50_us"] > 0 and result["candidates"] == 2
