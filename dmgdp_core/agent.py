@@ -35,7 +35,7 @@ class Agent(nn.Module):
         spec = config.spec
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.actor = make_policy(spec.policy, obs_dim, act_dim, config.hidden_dim, config.n_timesteps,
-                                 config.beta_min, config.beta_max)
+                                 config.beta_min, config.beta_max, config.sampler)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)  # the EMA actor of Eq. 16
         self.critic = TwinCritic(obs_dim, act_dim, config.hidden_dim)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)

@@ -30,7 +30,14 @@ def _eval(args: argparse.Namespace) -> int:
         result = evaluate_model(args.checkpoint, args.episodes, args.seed, args.env, args.max_episode_steps).summary()
     else:
         result = evaluate_checkpoint(args.checkpoint, args.episodes, args.candidates, args.seed, args.env,
-                                     args.max_episode_steps).summary()
+                                     args.max_episode_steps, args.sampler).summary()
+        if args.sample_fit:
+            from .evaluate import sample_fit
+
+            result["sample_fit"] = fit = sample_fit(args.checkpoint, seed=args.seed, sampler=args.sampler)
+            print(f"samples vs data actions ({fit['sampler']} sampler, {fit['states']} states): mean squared "
+                  f"distance {fit['mse_to_data_action']:.4f}, marginal W1 {fit['wasserstein1_marginal_mean']:.4f}, "
+                  f"saturated {fit['saturated_fraction']:.3f} (data {fit['data_saturated_fraction']:.3f})")
     score = result.get("normalized_score_mean")
     print(f"return {result['return_mean']:.1f} +- {result['return_std']:.1f} over {args.episodes} episodes"
           + (f", normalised score {score:.1f} +- {result['normalized_score_std']:.1f}" if score is not None else ""))
@@ -192,6 +199,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=50, help="K sampled actions, softmax over min-Q; 1: one sample")
     p.add_argument("--seed", type=int, default=100)
     p.add_argument("--env", help="override the environment id stored in the checkpoint")
+    p.add_argument("--sampler", choices=("literal", "posterior"),
+                   help="swap the reverse step of a checkpoint's diffusion actor (same weights)")
+    p.add_argument("--sample-fit", action="store_true",
+                   help="checkpoints: also how far K = 1 samples fall from the data's actions")
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("toy", help="the paper's Figure 1 task: train dmgdp, dql, td3bc-gan; PNG + JSON")

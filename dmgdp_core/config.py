@@ -11,6 +11,8 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from .schedule import SAMPLERS
+
 
 @dataclass(frozen=True)
 class AlgoSpec:
@@ -60,6 +62,10 @@ class TrainConfig:
     beta_min: float = 0.1  # VP schedule
     beta_max: float = 10.0
     disc_hidden: tuple[int, int] = (400, 300)  # discriminator widths
+    # The reverse step (schedule.VPSchedule), shared by training, evaluation and the exported model:
+    # "literal" is Eq. 10 with sigma_i = sqrt(beta_i); "posterior" is DDPM's posterior with a^0
+    # clipped to the action box (official Diffusion-QL).
+    sampler: str = "literal"
 
     # --- optimisation ---
     actor_lr: float = 3e-4
@@ -100,6 +106,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise ValueError(f"unknown precision {self.precision!r}; choose one of {PRECISIONS}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"unknown sampler {self.sampler!r}; choose one of {SAMPLERS}")
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown algo {self.algo!r}; choose one of {sorted(ALGORITHMS)}")
         positive = ("steps", "batch_size", "hidden_dim", "n_timesteps", "policy_delay",

@@ -20,10 +20,10 @@ class DiffusionPolicy(nn.Module):
     """Conditional DDPM over actions with the VP schedule (Eq. 9, 10; loss Eq. 3)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, n_timesteps: int = 5,
-                 beta_min: float = 0.1, beta_max: float = 10.0):
+                 beta_min: float = 0.1, beta_max: float = 10.0, sampler: str = "literal"):
         super().__init__()
         self.act_dim = act_dim
-        self.schedule = VPSchedule(n_timesteps, beta_min, beta_max)
+        self.schedule = VPSchedule(n_timesteps, beta_min, beta_max, sampler)
         self.denoiser = Denoiser(obs_dim, act_dim, hidden)
 
     @property
@@ -35,7 +35,7 @@ class DiffusionPolicy(nn.Module):
         return (batch, self.n_timesteps + 1, self.act_dim)
 
     def sample(self, state: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """Reverse chain, Eq. 10. state: [B, S]; noise: [B, N + 1, A] or None -> action [B, A] in [-1, 1]."""
+        """Reverse chain (Eq. 10, or its posterior form: `VPSchedule`). state: [B, S]; noise: [B, N + 1, A] or None -> action [B, A] in [-1, 1]."""
         if noise is None:
             noise = torch.randn(self.noise_shape(state.shape[0]), device=state.device)
         n = self.n_timesteps
@@ -111,9 +111,9 @@ class GeneratorPolicy(nn.Module):
 
 
 def make_policy(kind: str, obs_dim: int, act_dim: int, hidden: int, n_timesteps: int,
-                beta_min: float, beta_max: float) -> nn.Module:
+                beta_min: float, beta_max: float, sampler: str = "literal") -> nn.Module:
     if kind == "diffusion":
-        return DiffusionPolicy(obs_dim, act_dim, hidden, n_timesteps, beta_min, beta_max)
+        return DiffusionPolicy(obs_dim, act_dim, hidden, n_timesteps, beta_min, beta_max, sampler)
     if kind == "vae":
         return VAEPolicy(obs_dim, act_dim, hidden)
     if kind == "mlp":

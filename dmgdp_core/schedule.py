@@ -14,26 +14,40 @@ def vp_betas(n_timesteps: int, beta_min: float = 0.1, beta_max: float = 10.0) ->
     return 1.0 - alphas
 
 
+SAMPLERS = ("literal", "posterior")
+
+
 class VPSchedule(nn.Module):
     """Buffers indexed by step i - 1 (i = 1..N), computed once in float64, stored in float32.
 
     Forward process:  a^i = sqrt(abar_i) a^0 + sqrt(1 - abar_i) eps                 (Eq. 3)
-    Reverse step:     a^{i-1} = a^i / sqrt(alpha_i)
-                                - beta_i / sqrt(alpha_i (1 - abar_i)) eps_theta(a^i, s, i)
-                                + sigma_i z                                          (Eq. 10)
-    with sigma_i = sqrt(beta_i) for i > 1 and sigma_1 = 0: like DDPM (Ho et al., Alg. 2) and
-    Diffusion-QL, the last step adds no noise, otherwise the returned action would carry
-    sqrt(beta_1) ~ 0.44 of fresh noise with the VP schedule at N = 5.
+
+    Reverse step, `sampler="literal"` (Eq. 10 as written):
+        a^{i-1} = a^i / sqrt(alpha_i) - beta_i / sqrt(alpha_i (1 - abar_i)) eps_theta(a^i, s, i) + sigma_i z
+        with sigma_i = sqrt(beta_i) for i > 1 and sigma_1 = 0: like DDPM (Ho et al., Alg. 2), the
+        last step adds no noise (otherwise the action would carry sqrt(beta_1) ~ 0.44 of fresh noise).
+
+    Reverse step, `sampler="posterior"` (DDPM's posterior q(a^{i-1} | a^i, a^0), as official
+    Diffusion-QL samples): predict a^0 = (a^i - sqrt(1 - abar_i) eps_theta) / sqrt(abar_i), clip it
+    to the action box [-1, 1], then
+        a^{i-1} = c0_i a^0 + ci_i a^i + sigma_i z,   sigma_i^2 = beta_i (1 - abar_{i-1}) / (1 - abar_i).
+    Unclipped, its mean equals Eq. 10's; the clip and the smaller variance are the difference
+    (sigma at i = 2..5 with N = 5: 0.40 0.65 0.81 0.90, against 0.68 0.80 0.87 0.91 literal).
     """
 
-    def __init__(self, n_timesteps: int = 5, beta_min: float = 0.1, beta_max: float = 10.0):
+    def __init__(self, n_timesteps: int = 5, beta_min: float = 0.1, beta_max: float = 10.0,
+                 sampler: str = "literal"):
         super().__init__()
+        if sampler not in SAMPLERS:
+            raise ValueError(f"unknown sampler {sampler!r}; choose one of {SAMPLERS}")
         betas = vp_betas(n_timesteps, beta_min, beta_max)
         alphas = 1.0 - betas
         alphas_cumprod = torch.cumprod(alphas, dim=0)
+        alphas_cumprod_prev = torch.cat([torch.ones(1, dtype=torch.float64), alphas_cumprod[:-1]])
         sigmas = betas.sqrt()
         sigmas[0] = 0.0
-        self.n_timesteps = n_timesteps
+        posterior_var = betas * (1.0 - alphas_cumprod_prev) / (1.0 - alphas_cumprod)
+        self.n_timesteps, self.sampler = n_timesteps, sampler
         buffers = {
             "betas": betas,
             "alphas_cumprod": alphas_cumprod,
@@ -42,6 +56,12 @@ class VPSchedule(nn.Module):
             "reverse_x_coef": 1.0 / alphas.sqrt(),
             "reverse_eps_coef": betas / (alphas * (1.0 - alphas_cumprod)).sqrt(),
             "reverse_sigma": sigmas,
+            # posterior form: a^0 = x0_a_coef a^i - x0_eps_coef eps; mean = post_x0_coef a^0 + post_a_coef a^i
+            "x0_a_coef": (1.0 / alphas_cumprod).sqrt(),
+            "x0_eps_coef": (1.0 / alphas_cumprod - 1.0).sqrt(),
+            "post_x0_coef": betas * alphas_cumprod_prev.sqrt() / (1.0 - alphas_cumprod),
+            "post_a_coef": (1.0 - alphas_cumprod_prev) * alphas.sqrt() / (1.0 - alphas_cumprod),
+            "posterior_sigma": posterior_var.sqrt(),
         }
         for name, value in buffers.items():
             self.register_buffer(name, value.float(), persistent=False)
@@ -52,6 +72,9 @@ class VPSchedule(nn.Module):
         return self.sqrt_alphas_cumprod[idx, None] * a0 + self.sqrt_one_minus_alphas_cumprod[idx, None] * eps
 
     def reverse_step(self, a_i: torch.Tensor, eps_pred: torch.Tensor, i: int, z: torch.Tensor) -> torch.Tensor:
-        """One step of Eq. 10 from a^i to a^{i-1}; i is a Python int in 1..N."""
+        """One reverse step from a^i to a^{i-1} with this schedule's sampler; i is a Python int in 1..N."""
         k = i - 1
-        return self.reverse_x_coef[k] * a_i - self.reverse_eps_coef[k] * eps_pred + self.reverse_sigma[k] * z
+        if self.sampler == "literal":  # Eq. 10
+            return self.reverse_x_coef[k] * a_i - self.reverse_eps_coef[k] * eps_pred + self.reverse_sigma[k] * z
+        a0 = (self.x0_a_coef[k] * a_i - self.x0_eps_coef[k] * eps_pred).clamp(-1.0, 1.0)
+        return self.post_x0_coef[k] * a0 + self.post_a_coef[k] * a_i + self.posterior_sigma[k] * z

@@ -7,7 +7,7 @@ OOD score. Noise is an input, so outputs are reproducible and the runtime owns t
 Work that is the same in every step is done once, at export time or once per call:
 - the time embedding of step i enters the first layer as a constant vector c_i = W_t t(i) + b;
 - the state's share of the first layer, W_s s, is computed once per call, not once per step;
-- the reverse-step coefficient beta_i / sqrt(alpha_i (1 - abar_i)) is folded into the last layer.
+- the reverse step's eps coefficient (Eq. 10's, or the posterior form's a^0 one) is folded into the last layer.
 """
 
 from __future__ import annotations
@@ -88,6 +88,22 @@ class GraphBuilder:
         return self.linear(h, layers[-1], last_scale)
 
 
+def _reverse_step(g: GraphBuilder, sched, a: str, pre: str, tail: list[nn.Linear], i: int) -> tuple[str, float]:
+    """The noise-free part of reverse step i (the schedule's sampler) and its sigma_i. The eps
+    coefficient is folded into the denoiser's last layer in both forms."""
+    k = i - 1
+    if sched.sampler == "literal":  # Eq. 10: a / sqrt(alpha) - coef * eps
+        scaled_eps = g.mlp_tail(pre, tail, last_scale=-float(sched.reverse_eps_coef[k]))
+        return g.op("Add", g.op("Mul", a, g.const(float(sched.reverse_x_coef[k]))), scaled_eps), float(sched.reverse_sigma[k])
+    # posterior: a^0 clipped to the action box, then the posterior mean
+    scaled_eps = g.mlp_tail(pre, tail, last_scale=-float(sched.x0_eps_coef[k]))
+    a0 = g.op("Clip", g.op("Add", g.op("Mul", a, g.const(float(sched.x0_a_coef[k]))), scaled_eps),
+              g.const(-1.0), g.const(1.0))
+    mean = g.op("Add", g.op("Mul", a0, g.const(float(sched.post_x0_coef[k]))),
+                g.op("Mul", a, g.const(float(sched.post_a_coef[k]))))
+    return mean, float(sched.posterior_sigma[k])
+
+
 def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidates: int):
     """The ONNX GraphProto of the policy. Only diffusion actors export (their chain is the product)."""
     from dmgdp_core.policies import DiffusionPolicy
@@ -122,10 +138,7 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
             t_emb = den.time_mlp(torch.tensor([i])).double()[0]
         c_i = (w_t @ t_emb + first.bias.detach().double()).numpy()  # constant per step
         pre = g.op("Add", g.op("Add", g.op("MatMul", a, g.const(w_a.numpy().T)), state_proj), g.const(c_i))
-        k_i = -float(sched.reverse_eps_coef[i - 1])
-        scaled_eps = g.mlp_tail(pre, layers[1:], last_scale=k_i)  # = -coef_i * eps_theta
-        a = g.op("Add", g.op("Mul", a, g.const(float(sched.reverse_x_coef[i - 1]))), scaled_eps)
-        sigma = float(sched.reverse_sigma[i - 1])
+        a, sigma = _reverse_step(g, sched, a, pre, layers[1:], i)
         if sigma > 0:
             a = g.op("Add", a, g.op("Mul", slots[slot], g.const(sigma)))
     a = g.op("Clip", a, g.const(-1.0), g.const(1.0))

@@ -18,12 +18,12 @@ from export.onnx_export import ExportError, export_checkpoint, torch_reference
 from tests.conftest import run_cli
 
 
-def train_tiny(out, algo="dmgdp", obs_dim=7):
+def train_tiny(out, algo="dmgdp", obs_dim=7, sampler="literal"):
     t = synthetic_transitions(obs_dim, 3, size=3000, episode_len=100)
     info = DatasetInfo("synthetic/tiny", None, None, obs_dim, 3, [-2.0, -1.0, 0.0], [2.0, 1.0, 1.0], None, None,
                        30, 3000, "0" * 64)
     cfg = TrainConfig(dataset="synthetic/tiny", algo=algo, steps=30, hidden_dim=32, disc_hidden=(32, 32),
-                      batch_size=64, eval_every=0, log_every=10, checkpoint_every=30)
+                      batch_size=64, eval_every=0, log_every=10, checkpoint_every=30, sampler=sampler)
     Trainer(cfg, out, data=(t, info), progress=False).run()
     return out / "checkpoint.pt"
 
@@ -53,6 +53,15 @@ def test_onnx_matches_torch_on_the_same_noise(checkpoint, tmp_path, candidates):
     np.testing.assert_allclose(ood, want[2], atol=1e-5)
     assert (action >= np.array([-2, -1, 0]) - 1e-6).all() and (action <= np.array([2, 1, 1]) + 1e-6).all()
     assert ((ood > 0) & (ood < 1)).all()
+
+
+@pytest.mark.parametrize("candidates", [1, 4])
+def test_the_posterior_sampler_exports_the_same_chain(tmp_path, candidates):
+    ckpt = train_tiny(tmp_path / "run", sampler="posterior")
+    report = export_checkpoint(ckpt, tmp_path / "p.onnx", candidates=candidates, verify=True)
+    assert report["max_abs_action_diff"] <= 1e-5
+    clips = [n for n in onnx.load(tmp_path / "p.onnx").graph.node if n.op_type == "Clip"]
+    assert len(clips) == 5 + 1  # a^0 clipped at each of the N = 5 steps, then the action
 
 
 def test_k_candidates_pick_the_argmax_of_min_q(checkpoint, tmp_path):

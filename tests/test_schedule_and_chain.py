@@ -100,3 +100,36 @@ def test_diffusion_loss_is_per_sample_and_falls_for_a_fitting_denoiser():
         policy.bc_loss(state, action).mean().backward()
         opt.step()
     assert policy.bc_loss(state, action).mean().item() < 0.5 * start
+
+
+def test_posterior_sampler_sigmas_are_ddpm_posterior_ones():
+    s = VPSchedule(5, sampler="posterior")
+    # sigma_i = sqrt(beta_i (1 - abar_{i-1}) / (1 - abar_i)), by hand at i = 2..5 (issue 13's figures)
+    assert s.posterior_sigma[0] == 0
+    torch.testing.assert_close(s.posterior_sigma[1:], torch.tensor([0.40, 0.65, 0.81, 0.90]), atol=6e-3, rtol=0)
+    torch.testing.assert_close(s.reverse_sigma[1:], torch.tensor([0.68, 0.80, 0.87, 0.91]), atol=6e-3, rtol=0)
+    with pytest.raises(ValueError, match="sampler"):
+        VPSchedule(5, sampler="ddim")
+
+
+def test_posterior_step_clips_the_predicted_a0_and_equals_eq10_without_the_clip():
+    s = VPSchedule(5, sampler="posterior")
+    literal = VPSchedule(5)
+    torch.manual_seed(0)
+    a_i, z = torch.randn(64, 3), torch.zeros(64, 3)
+    for i in range(1, 6):
+        k = i - 1
+        abar = s.alphas_cumprod[k].double()
+        abar_prev = s.alphas_cumprod[k - 1].double() if i > 1 else torch.tensor(1.0, dtype=torch.float64)
+        beta = s.betas[k].double()
+        # an eps whose a^0 lies inside the box: the posterior mean is exactly Eq. 10's mean
+        a0_inside = 0.5 * torch.tanh(torch.randn(64, 3)).double()
+        eps = ((a_i.double() - abar.sqrt() * a0_inside) / (1 - abar).sqrt()).float()
+        torch.testing.assert_close(s.reverse_step(a_i, eps, i, z), literal.reverse_step(a_i, eps, i, z),
+                                   atol=1e-5, rtol=1e-5)
+        # an eps whose a^0 lies far outside: the mean uses the clipped a^0
+        a0_out = torch.full((64, 3), 3.0, dtype=torch.float64)
+        eps = ((a_i.double() - abar.sqrt() * a0_out) / (1 - abar).sqrt()).float()
+        mean = (beta * abar_prev.sqrt() / (1 - abar) * 1.0
+                + (1 - abar_prev) * (1 - beta).sqrt() / (1 - abar) * a_i.double())
+        torch.testing.assert_close(s.reverse_step(a_i, eps, i, z).double(), mean, atol=1e-4, rtol=1e-4)
