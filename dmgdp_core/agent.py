@@ -24,6 +24,13 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
         torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
 
 
+def auroc(positive: torch.Tensor, negative: torch.Tensor) -> float:
+    """P(positive > negative) over all pairs, ties half (the Mann-Whitney form of the AUROC)."""
+    greater = (positive[:, None] > negative[None, :]).float().mean()
+    ties = (positive[:, None] == negative[None, :]).float().mean()
+    return float(greater + 0.5 * ties)
+
+
 def _adam(params, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, foreach=True)
 
@@ -87,16 +94,22 @@ class Agent(nn.Module):
 
     # ------------------------------------------------------------------ stages
     def _update_discriminator(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Eq. 18 on stacked neighbour pairs: real (s, a, s', a'), fake (s, pi(s), s', pi(s'))."""
-        d_real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)
-        d_fake = self.discriminator(b.obs, fake, b.next_obs, fake_next)
-        penalty = losses.gradient_penalty(self.discriminator, b.obs, b.act, b.next_obs, b.next_act, fake, fake_next)
-        loss = losses.wgan_discriminator_loss(d_fake, d_real, penalty, self.config.gp_weight, b.mask)
-        self.disc_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.disc_opt.step()
-        return {"losses/disc_loss": loss.detach(), "disc/d_real": losses.masked_mean(d_real, b.mask).detach(),
-                "disc/d_fake": losses.masked_mean(d_fake, b.mask).detach()}
+        """Eq. 18 on stacked neighbour pairs: real (s, a, s', a'), fake (s, pi(s), s', pi(s')), `disc_steps`
+        times on this batch (a fresh gradient-penalty interpolation each time)."""
+        cfg = self.config
+        for _ in range(cfg.disc_steps):
+            d_real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)
+            d_fake = self.discriminator(b.obs, fake, b.next_obs, fake_next)
+            penalty = losses.gradient_penalty(self.discriminator, b.obs, b.act, b.next_obs, b.next_act, fake, fake_next)
+            loss = losses.wgan_discriminator_loss(d_fake, d_real, penalty, cfg.gp_weight, b.mask)
+            self.disc_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.disc_opt.step()
+        d_real_mean, d_fake_mean = losses.masked_mean(d_real, b.mask).detach(), losses.masked_mean(d_fake, b.mask).detach()
+        return {"losses/disc_loss": loss.detach(), "disc/d_real": d_real_mean, "disc/d_fake": d_fake_mean,
+                "disc/gap": d_real_mean - d_fake_mean,
+                "losses/disc_adversarial": d_fake_mean - d_real_mean,  # Eq. 18 without the penalty
+                "losses/disc_penalty": losses.masked_mean(penalty, b.mask).detach()}
 
     def _update_critic(self, b: Batch) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Eq. 16 with a' from the target (EMA) actor; optional max-Q backup over sampled a'.
@@ -121,9 +134,10 @@ class Agent(nn.Module):
         self.critic_opt.step()
         return metrics, q1.detach()
 
-    def _update_actor(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor | None,
-                      q_data: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Eq. 17: -alpha Q(s, pi(s)) - S_D + lambda * [D(s, pi(s)) / D(s, a)] * L_d."""
+    def actor_objective(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor | None,
+                        q_data: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
+        """Eq. 17, to minimise: -alpha Q(s, pi(s)) - S_D + lambda * [D(s, pi(s)) / D(s, a)] * L_d.
+        Returns (loss, its terms, the confidence weight per sample)."""
         cfg, spec = self.config, self.config.spec
         bc = self.actor.bc_loss(b.obs, b.act)
         weight = torch.ones_like(bc)
@@ -134,21 +148,63 @@ class Agent(nn.Module):
             if spec.use_confidence:
                 with torch.no_grad():
                     d_real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)
-                weight = losses.confidence_weight(d_fake, d_real, b.mask, cfg.d_min, cfg.confidence_max)  # Eq. 14
+                weight = losses.confidence_weight(d_fake, d_real, b.mask, cfg.d_min, cfg.confidence_min,
+                                                  cfg.confidence_max, cfg.confidence)  # Eq. 14
         q_pi = self.critic.q1_value(b.obs, fake) if spec.use_q else None  # Q_1 only, as in Diffusion-QL
         loss, terms = losses.actor_loss(q_pi, q_data, score, weight, bc, cfg.lam, cfg.score_weight, b.mask,
                                         use_q=spec.use_q)
+        terms["bc_unweighted"] = bc.mean()
+        return loss, terms, weight
+
+    def _update_actor(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor | None,
+                      q_data: torch.Tensor) -> dict[str, torch.Tensor]:
+        cfg = self.config
+        loss, terms, weight = self.actor_objective(b, fake, fake_next, q_data)
         # Gradients for the actor only: the critic's and D's weight gradients of this loss are never used.
         params = list(self.actor.parameters())
         for p, g in zip(params, torch.autograd.grad(loss, params, allow_unused=True)):
             p.grad = g
-        metrics = {"losses/actor_loss": loss.detach(), "losses/bc_loss_unweighted": bc.mean().detach(),
+        metrics = {"losses/actor_loss": loss.detach(), "losses/bc_loss_unweighted": terms.pop("bc_unweighted").detach(),
                    "disc/confidence": weight.mean()}
+        if self.config.spec.use_confidence:
+            p10, p50, p90 = torch.quantile(weight.float(), weight.new_tensor([0.1, 0.5, 0.9], dtype=torch.float32))
+            metrics.update({"disc/confidence_p10": p10, "disc/confidence_p50": p50, "disc/confidence_p90": p90})
         metrics.update({f"losses/{k}": v.detach() for k, v in terms.items()})
         if cfg.grad_clip > 0:
             metrics["grad/actor_norm"] = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip, foreach=True)
         self.actor_opt.step()
         return metrics
+
+    def actor_term_grad_norms(self, b: Batch) -> dict[str, float]:
+        """The actor-gradient norm of each term of Eq. 17 on its own (alpha Q, S_D, weighted BC), as the
+        term enters the loss (with lambda and the S_D weight). A diagnostic: no parameter changes."""
+        cfg, spec = self.config, self.config.spec
+        with torch.no_grad():
+            q_data = self.critic.q1_value(b.obs, b.act)
+        fake = self.actor.sample(b.obs)
+        fake_next = self.actor.sample(b.next_obs) if spec.use_discriminator else None
+        _, terms, _ = self.actor_objective(b, fake, fake_next, q_data)
+        parts = {"bc": cfg.lam * terms["bc_loss"]}
+        if "q_loss" in terms:
+            parts["q"] = terms["q_loss"]
+        if "score" in terms:
+            parts["score"] = -cfg.score_weight * terms["score"]
+        params = [p for p in self.actor.parameters() if p.requires_grad]
+        norms = {}
+        for name, term in parts.items():
+            grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+            norms[f"grad/actor_{name}_term"] = float(torch.linalg.vector_norm(
+                torch.stack([torch.linalg.vector_norm(g) for g in grads if g is not None])))
+        return norms
+
+    @torch.no_grad()
+    def discriminator_auroc(self, b: Batch) -> dict[str, float]:
+        """How well D tells real stacked pairs from generated ones on `b` (a fixed held-out batch):
+        AUROC = P(D(real) > D(fake)), ties counted half. 0.5: D cannot tell them apart."""
+        real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)[b.mask > 0]
+        fake, fake_next = self.actor.sample(torch.cat([b.obs, b.next_obs])).chunk(2)
+        fake = self.discriminator(b.obs, fake, b.next_obs, fake_next)[b.mask > 0]
+        return {"disc/auroc_heldout": auroc(real, fake)}
 
     def _update_targets(self) -> None:
         """Soft critic targets every step; the EMA actor every `ema_every` steps, a copy before `ema_start`."""

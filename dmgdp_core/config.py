@@ -36,6 +36,7 @@ ALGORITHMS: dict[str, AlgoSpec] = {
 
 
 PRECISIONS = ("fp32", "bf16")
+CONFIDENCE_FORMS = ("sample", "batch")
 
 
 @dataclass
@@ -64,8 +65,9 @@ class TrainConfig:
     disc_hidden: tuple[int, int] = (400, 300)  # discriminator widths
     # The reverse step (schedule.VPSchedule), shared by training, evaluation and the exported model:
     # "literal" is Eq. 10 with sigma_i = sqrt(beta_i); "posterior" is DDPM's posterior with a^0
-    # clipped to the action box (official Diffusion-QL).
-    sampler: str = "literal"
+    # clipped to the action box (official Diffusion-QL). The same bc weights sampled both ways scored
+    # higher and fell closer to each state's data action with "posterior" (reports/samplers-bc).
+    sampler: str = "posterior"
 
     # --- optimisation ---
     actor_lr: float = 3e-4
@@ -93,8 +95,12 @@ class TrainConfig:
     # D (D(fake) > D(real) throughout) and halfcheetah-medium collapsed to a score of -0.5 at 25k steps
     # (runs/failed in the model card). c = 2 bounds it by 1, the scale of the normalised Q term.
     score_c: float = 2.0
+    disc_steps: int = 1  # D updates per iteration on the iteration's batch (WGAN-GP uses 5)
     d_min: float = 1e-3  # D(s, a) floor in the confidence ratio's denominator
-    confidence_max: float = 10.0  # cap of the per-sample confidence ratio (Eq. 14)
+    # Eq. 14: "sample", the paper's per-sample ratio, or "batch", a ratio of batch means (public code)
+    confidence: str = "sample"
+    confidence_min: float = 0.0  # the ratio's floor: a D that wins cannot switch the BC term off
+    confidence_max: float = 10.0  # the ratio's cap
 
     # --- evaluation, logging, checkpoints ---
     eval_every: int = 50_000  # 0 disables periodic evaluation
@@ -110,7 +116,7 @@ class TrainConfig:
             raise ValueError(f"unknown sampler {self.sampler!r}; choose one of {SAMPLERS}")
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown algo {self.algo!r}; choose one of {sorted(ALGORITHMS)}")
-        positive = ("steps", "batch_size", "hidden_dim", "n_timesteps", "policy_delay",
+        positive = ("steps", "batch_size", "hidden_dim", "n_timesteps", "policy_delay", "disc_steps",
                     "ema_every", "backup_samples", "eval_candidates", "log_every",
                     "checkpoint_every", "threads")
         for name in positive:
@@ -122,8 +128,11 @@ class TrainConfig:
             raise ValueError(f"need 0 < tau <= 1 and 0 <= ema_decay < 1, got {self.tau=}, {self.ema_decay=}")
         if self.score_c <= 1.0:
             raise ValueError(f"score_c must be > 1 so that -log(c - D) stays finite for D in (0, 1), got {self.score_c=}")
-        if not 0.0 < self.d_min < 1.0 or self.confidence_max <= 0:
-            raise ValueError(f"need 0 < d_min < 1 and confidence_max > 0, got {self.d_min=}, {self.confidence_max=}")
+        if not 0.0 < self.d_min < 1.0 or not 0.0 <= self.confidence_min <= self.confidence_max:
+            raise ValueError(f"need 0 < d_min < 1 and 0 <= confidence_min <= confidence_max, got {self.d_min=}, "
+                             f"{self.confidence_min=}, {self.confidence_max=}")
+        if self.confidence not in CONFIDENCE_FORMS:
+            raise ValueError(f"unknown confidence {self.confidence!r}; choose one of {CONFIDENCE_FORMS}")
         self.disc_hidden = tuple(int(w) for w in self.disc_hidden)
 
     @property

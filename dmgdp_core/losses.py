@@ -51,14 +51,20 @@ def policy_score(d_fake: torch.Tensor, c: float) -> torch.Tensor:
 
 
 def confidence_weight(d_fake: torch.Tensor, d_real: torch.Tensor, mask: torch.Tensor, d_min: float,
-                      max_weight: float) -> torch.Tensor:
-    """Eq. 14, per sample: D(s, pi(s)) / D(s, a), detached (a weight on L_d, not a path for gradients).
+                      min_weight: float, max_weight: float, form: str = "sample") -> torch.Tensor:
+    """Eq. 14: D(s, pi(s)) / D(s, a), detached (a weight on L_d, not a path for gradients). -> [B]
 
-    D is in (0, 1) by its Sigmoid; the denominator is floored at d_min and the ratio capped at
-    max_weight so that one sample the discriminator rejects cannot blow up the BC term.
+    form "sample": the paper's per-sample ratio; "batch": one ratio of batch means (the authors'
+    public code), E[D(s, pi(s))] / E[D(s, a)], the same for every sample. D is in (0, 1) by its
+    Sigmoid; the denominator is floored at d_min and the ratio kept in [min_weight, max_weight], so
+    that neither one rejected sample blows the BC term up nor a winning D switches it off.
     Samples without a neighbour pair (episode ends) get weight 1.
     """
-    ratio = (d_fake / d_real.clamp_min(d_min)).clamp(max=max_weight)
+    if form == "batch":
+        ratio = (masked_mean(d_fake, mask) / masked_mean(d_real, mask).clamp_min(d_min)).expand_as(d_fake)
+    else:
+        ratio = d_fake / d_real.clamp_min(d_min)
+    ratio = ratio.clamp(min_weight, max_weight)
     return torch.where(mask > 0, ratio, torch.ones_like(ratio)).detach()
 
 

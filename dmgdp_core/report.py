@@ -33,7 +33,9 @@ def collect_runs(sweep_dir: str | Path) -> list[dict]:
             continue
         config = json.loads(config_path.read_text())
         curve = _read_eval(run)
-        runs.append({"name": run.name, "dataset": config["dataset"], "algo": config["algo"], "seed": config["seed"],
+        label = run.name.split("__")[1]  # the trial's algo, or its variant's name (sweep.trial_name)
+        runs.append({"name": run.name, "dataset": config["dataset"], "algo": config["algo"], "label": label,
+                     "seed": config["seed"],
                      "lam": config["lam"], "config": config, "curve": curve,
                      "final": curve[-1][1] if curve and curve[-1][0] >= config["steps"] else None})
     return runs
@@ -41,7 +43,7 @@ def collect_runs(sweep_dir: str | Path) -> list[dict]:
 
 def column_name(run: dict, swept: set[str]) -> str:
     extra = [f"{k}={run['config'][k]}" for k in sorted(swept)]
-    return run["algo"] + (f" ({', '.join(extra)})" if extra else "")
+    return run["label"] + (f" ({', '.join(extra)})" if extra else "")
 
 
 def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str = "",
@@ -84,6 +86,7 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
         lines += [f"Not finished (left out): {', '.join(missing)}", ""]
     lines += _sessions_section(sweep_dir)
     plots = _plot_curves(out, runs, swept)
+    plots += _plot_diagnostics(out, sweep_dir, runs, swept)
     if "lam" in swept:
         plots.append(_plot_lambda(out, runs))
     lines += [f"![{p.stem}]({p.name})" for p in plots]
@@ -183,3 +186,58 @@ def _plot_lambda(out: Path, runs: list[dict]) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+# The diagnostics of issue 13, one panel each: (metrics.csv columns, panel title).
+DIAGNOSTIC_PANELS = (
+    (("disc/d_real", "disc/d_fake"), "D(real) solid, D(fake) dashed"),
+    (("disc/auroc_heldout",), "D's AUROC, held-out pairs"),
+    (("disc/confidence_p10", "disc/confidence_p50", "disc/confidence_p90"), "confidence ratio p10 / p50 / p90"),
+    (("grad/actor_q_term",), "actor grad norm: alpha Q"),
+    (("grad/actor_score_term",), "actor grad norm: S_D"),
+    (("grad/actor_bc_term",), "actor grad norm: weighted BC"),
+)
+
+
+def _read_metrics(run_dir: Path) -> dict[str, list[float]]:
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return {}
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: [float(r[k]) if r.get(k) not in ("", None) else np.nan for r in rows] for k in (rows[0] if rows else [])}
+
+
+def _plot_diagnostics(out: Path, sweep_dir: Path, runs: list[dict], swept: set[str]) -> list[Path]:
+    """diagnostics_<dataset>.png: the discriminator and actor-gradient diagnostics, one line per run
+    (a colour per column), where the runs logged them."""
+    import matplotlib.pyplot as plt
+
+    paths = []
+    styles = ("-", "--", ":")
+    for dataset in sorted({r["dataset"] for r in runs}):
+        dataset_runs = [r for r in runs if r["dataset"] == dataset]
+        metrics = {r["name"]: _read_metrics(Path(sweep_dir) / "runs" / r["name"]) for r in dataset_runs}
+        if not any("grad/actor_bc_term" in m for m in metrics.values()):
+            continue  # runs from before the diagnostics existed
+        names = sorted({column_name(r, swept) for r in dataset_runs})
+        colours = {name: f"C{i % 10}" for i, name in enumerate(names)}
+        fig, axes = plt.subplots(2, 3, figsize=(13, 6.5))
+        for (keys, title), ax in zip(DIAGNOSTIC_PANELS, axes.flat):
+            for run in dataset_runs:
+                m = metrics[run["name"]]
+                for key, style in zip(keys, styles):
+                    if key in m:
+                        ax.plot(m["step"], m[key], style, color=colours[column_name(run, swept)], lw=1)
+            ax.set_title(title, fontsize=9)
+            ax.set_xlabel("gradient step", fontsize=8)
+            ax.grid(alpha=0.3)
+        handles = [plt.Line2D([], [], color=colours[n], label=n) for n in names]
+        fig.legend(handles=handles, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8)
+        fig.suptitle(f"diagnostics, {dataset} (one line per run)", fontsize=10)
+        fig.tight_layout()
+        path = out / f"diagnostics_{dataset.replace('/', '_')}.png"
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        paths.append(path)
+    return paths

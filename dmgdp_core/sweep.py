@@ -14,6 +14,9 @@ A sweep config (YAML):
     seeds: [0, 1]
     grid: {lam: [0.5, 1.0]}      # optional: any TrainConfig field, swept
     set: {eval_episodes: 5}      # optional: any TrainConfig field, fixed
+    variants:                    # optional, instead of algos: named settings, each a column
+      dmgdp-gp0.5: {algo: dmgdp, gp_weight: 0.5}
+      dql: {algo: dql}
     steps: 20000
     cpus_per_trial: 1
     max_concurrent: 2
@@ -41,14 +44,15 @@ def shipped_sweeps() -> list[str]:
 class SweepConfig:
     name: str
     datasets: list[str]
-    algos: list[str]
     seeds: list[int]
     steps: int
+    algos: list[str] = field(default_factory=list)
     grid: dict[str, list[Any]] = field(default_factory=dict)
     set: dict[str, Any] = field(default_factory=dict)
     cpus_per_trial: float = 1.0
     gpus_per_trial: float = 0.0
     max_concurrent: int = 0  # 0: as many as the resources allow
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)  # label -> {algo, TrainConfig overrides}
 
     @classmethod
     def load(cls, path_or_name: str | os.PathLike) -> "SweepConfig":
@@ -75,28 +79,36 @@ class SweepConfig:
     def validate(self) -> None:
         from .config import ALGORITHMS, TrainConfig
 
-        for algo in self.algos:
+        if self.algos and self.variants:
+            raise ValueError(f"sweep {self.name}: give algos or variants, not both")
+        for label, variant in self.variants.items():
+            if "algo" not in variant or "__" in label:
+                raise ValueError(f"sweep {self.name}: variant {label!r} needs an algo (and no '__' in its name)")
+        for algo in self.algos + [v["algo"] for v in self.variants.values()]:
             if algo not in ALGORITHMS:
                 raise ValueError(f"sweep {self.name}: unknown algo {algo!r}; choose from {sorted(ALGORITHMS)}")
         fields = set(TrainConfig.__dataclass_fields__)
-        for key in [*self.grid, *self.set]:
+        for key in [*self.grid, *self.set, *(k for v in self.variants.values() for k in v)]:
             if key not in fields:
                 raise ValueError(f"sweep {self.name}: {key!r} is not a TrainConfig field")
-        if not (self.datasets and self.algos and self.seeds and self.steps > 0):
-            raise ValueError(f"sweep {self.name}: needs datasets, algos, seeds and steps > 0")
+        if not (self.datasets and (self.algos or self.variants) and self.seeds and self.steps > 0):
+            raise ValueError(f"sweep {self.name}: needs datasets, algos or variants, seeds and steps > 0")
 
     def trials(self) -> list[dict[str, Any]]:
-        """Every grid point: dataset x algo x seed x the `grid` hyperparameters."""
+        """Every grid point: dataset x algo (or variant) x seed x the `grid` hyperparameters."""
         keys = sorted(self.grid)
+        columns = [(label, dict(v)) for label, v in self.variants.items()] or [(a, {"algo": a}) for a in self.algos]
         points = []
-        for dataset, algo, seed, *values in itertools.product(self.datasets, self.algos, self.seeds,
-                                                               *(self.grid[k] for k in keys)):
-            points.append({"dataset": dataset, "algo": algo, "seed": seed, "hparams": dict(zip(keys, values))})
+        for dataset, (label, variant), seed, *values in itertools.product(
+                self.datasets, columns, self.seeds, *(self.grid[k] for k in keys)):
+            overrides = {k: v for k, v in variant.items() if k != "algo"}
+            points.append({"dataset": dataset, "algo": variant["algo"], "label": label, "variant": overrides, "seed": seed,
+                           "hparams": dict(zip(keys, values))})
         return points
 
 
 def trial_name(point: dict[str, Any]) -> str:
-    parts = [point["dataset"].replace("/", "-"), point["algo"], f"seed{point['seed']}"]
+    parts = [point["dataset"].replace("/", "-"), point.get("label", point["algo"]), f"seed{point['seed']}"]
     parts += [f"{k}={v}" for k, v in sorted(point["hparams"].items())]
     return "__".join(parts)
 
@@ -108,7 +120,7 @@ def train_trial(point: dict[str, Any], sweep_dir: str, steps: int, fixed: dict[s
     from .train import CHECKPOINT_NAME, Trainer
 
     out = Path(sweep_dir) / "runs" / trial_name(point)
-    overrides = {**fixed, **point["hparams"], "seed": point["seed"], "steps": steps}
+    overrides = {**fixed, **point.get("variant", {}), **point["hparams"], "seed": point["seed"], "steps": steps}
     config = TrainConfig.for_task(point["dataset"], point["algo"], **overrides)
     on_eval = None
     if report is not None:

@@ -21,6 +21,7 @@ from .evaluate import TorchPolicy, run_episodes
 from .scores import reference_scores
 
 CHECKPOINT_NAME = "checkpoint.pt"
+HOLDOUT = 2048  # transitions kept out of training for the diagnostics (at most a tenth of the data)
 # Fields that may differ between a run and its resumption (they do not change the maths done so far).
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "device", "threads"}
 
@@ -45,8 +46,8 @@ class Trainer:
         seed_everything(config.seed)
         self.transitions, self.info = data if data is not None else load_dataset(config.dataset)
         self.normalizer = Normalizer.fit(self.transitions.observations)
-        self.buffer = ReplayBuffer(self.transitions, self.normalizer, config.device,
-                                   config.reward_scale, config.reward_shift)
+        self.buffer = ReplayBuffer(self.transitions, self.normalizer, config.device, config.reward_scale,
+                                   config.reward_shift, holdout=min(HOLDOUT, len(self.transitions) // 10))
         self.agent = Agent(config, self.info.obs_dim, self.info.act_dim).to(config.device)
         self.sampler = torch.Generator(device=config.device).manual_seed(config.seed)
         self.start_step = 0
@@ -108,6 +109,7 @@ class Trainer:
                     now = time.perf_counter()
                     row = {k: float(sums[k]) / counts[k] for k in sorted(sums)}
                     row["charts/steps_per_s"] = (step - window_step) / max(now - window_start, 1e-9)
+                    row.update(self.diagnostics())
                     window_start, window_step = now, step
                     sums, counts = {}, {}
                     self._log_row("metrics.csv", step, row, writer)
@@ -126,6 +128,18 @@ class Trainer:
         return {"step": self.agent.step, "eval": self.last_eval}
 
     # ------------------------------------------------------------------ pieces
+    def diagnostics(self) -> dict[str, float]:
+        """At each log row: D's AUROC on the held-out pairs and each Eq. 17 term's actor-gradient norm.
+        Their random numbers come from a fork, so the training stream (and resume) is unchanged."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.config.seed + self.agent.step)
+            out = self.agent.actor_term_grad_norms(self.buffer.sample(self.config.batch_size, torch.Generator(
+                device=self.config.device).manual_seed(self.agent.step)))
+            heldout = self.buffer.heldout_batch()
+            if self.agent.discriminator is not None and heldout is not None:
+                out.update(self.agent.discriminator_auroc(heldout))
+        return out
+
     def evaluate(self, step: int, writer) -> dict | None:
         if not self.info.env_id:
             return None

@@ -101,7 +101,8 @@ def reference_update(agent, b) -> dict[str, torch.Tensor]:
             score = losses.policy_score(d_fake, cfg.score_c)
             if spec.use_confidence:
                 weight = losses.confidence_weight(d_fake, disc(b.obs, b.act, b.next_obs, b.next_act).detach(),
-                                                  b.mask, cfg.d_min, cfg.confidence_max)
+                                                  b.mask, cfg.d_min, cfg.confidence_min, cfg.confidence_max,
+                                                  cfg.confidence)
         q_pi = _plain_q(critic, b.obs, fake)[0]
         a_loss, _ = losses.actor_loss(q_pi, q1.detach(), score, weight, bc, cfg.lam, cfg.score_weight, b.mask)
         agent.actor_opt.zero_grad()

@@ -109,3 +109,59 @@ def test_max_q_backup_runs(buffer):
     agent = Agent(small_config("dmgdp", max_q_backup=True, backup_samples=4), 5, 2)
     m = agent.update(buffer.sample(64, torch.Generator().manual_seed(0)))
     assert np.isfinite(m["losses/critic_loss"].item())
+
+
+def test_disc_steps_steps_the_discriminator_that_many_times(buffer):
+    batch = buffer.sample(64, torch.Generator().manual_seed(0))
+    counts = {}
+    for n in (1, 3):
+        torch.manual_seed(0)
+        agent = Agent(small_config("dmgdp", disc_steps=n), 5, 2)
+        agent.update(batch)
+        counts[n] = int(agent.disc_opt.state_dict()["state"][0]["step"])
+    assert counts == {1: 1, 3: 3}
+
+
+def test_batch_confidence_is_one_value_and_the_floor_holds(buffer):
+    batch = buffer.sample(64, torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    m = Agent(small_config("dmgdp", confidence="batch"), 5, 2).update(batch)
+    assert m["disc/confidence_p10"].item() == pytest.approx(m["disc/confidence_p90"].item())
+    torch.manual_seed(0)
+    m = Agent(small_config("dmgdp", confidence_min=1.5, confidence_max=3.0), 5, 2).update(batch)
+    assert m["disc/confidence_p10"].item() >= 1.5 and m["disc/confidence_p90"].item() <= 3.0
+    assert {"disc/gap", "losses/disc_adversarial", "losses/disc_penalty"} <= set(m)
+    gap = m["disc/d_real"] - m["disc/d_fake"]
+    assert m["disc/gap"].item() == pytest.approx(gap.item()) == pytest.approx(-m["losses/disc_adversarial"].item())
+
+
+def test_actor_term_grad_norms_scale_with_their_weights(buffer):
+    batch = buffer.sample(64, torch.Generator().manual_seed(0))
+    norms = {}
+    for lam, score_weight in ((1.0, 1.0), (2.0, 0.5)):
+        torch.manual_seed(0)
+        agent = Agent(small_config("dmgdp", lam=lam, score_weight=score_weight), 5, 2)
+        torch.manual_seed(1)
+        norms[lam] = agent.actor_term_grad_norms(batch)
+    assert set(norms[1.0]) == {"grad/actor_q_term", "grad/actor_score_term", "grad/actor_bc_term"}
+    assert norms[2.0]["grad/actor_bc_term"] == pytest.approx(2 * norms[1.0]["grad/actor_bc_term"], rel=1e-4)
+    assert norms[2.0]["grad/actor_score_term"] == pytest.approx(0.5 * norms[1.0]["grad/actor_score_term"], rel=1e-4)
+    assert norms[2.0]["grad/actor_q_term"] == pytest.approx(norms[1.0]["grad/actor_q_term"], rel=1e-4)
+
+
+def test_auroc_by_hand():
+    from dmgdp_core.agent import auroc
+
+    assert auroc(torch.tensor([0.9, 0.8]), torch.tensor([0.1, 0.2])) == 1.0
+    assert auroc(torch.tensor([0.1]), torch.tensor([0.9])) == 0.0
+    # pairs: (0.5 > 0.4) yes, (0.5 = 0.5) half, (0.3 > 0.4) no, (0.3 > 0.5) no -> 1.5 / 4
+    assert auroc(torch.tensor([0.5, 0.3]), torch.tensor([0.4, 0.5])) == pytest.approx(0.375)
+
+
+def test_heldout_rows_never_reach_a_training_batch():
+    t = synthetic_transitions(5, 2, size=500, episode_len=50)
+    t.observations[:, 0] = np.arange(500)  # row ids, to see which rows a batch holds
+    buf = ReplayBuffer(t, Normalizer(np.zeros(5, np.float32), np.ones(5, np.float32)), holdout=50)
+    held = set(buf.heldout_batch().obs[:, 0].int().tolist())
+    seen = set(buf.sample(20_000, torch.Generator().manual_seed(0)).obs[:, 0].int().tolist())
+    assert len(held) == 50 and not held & seen and len(seen) == 450

@@ -72,9 +72,21 @@ def test_confidence_weight_is_the_per_sample_ratio_floored_capped_and_detached()
     d_fake = torch.tensor([0.2, 0.9, 0.5, 0.5], requires_grad=True)
     d_real = torch.tensor([0.4, 0.3, 0.0, 0.5])
     mask = torch.tensor([1.0, 1.0, 1.0, 0.0])
-    w = losses.confidence_weight(d_fake, d_real, mask, d_min=1e-3, max_weight=10.0)
+    w = losses.confidence_weight(d_fake, d_real, mask, d_min=1e-3, min_weight=0.0, max_weight=10.0)
     torch.testing.assert_close(w, torch.tensor([0.5, 3.0, 10.0, 1.0]))
     assert not w.requires_grad
+    floored = losses.confidence_weight(d_fake, d_real, mask, d_min=1e-3, min_weight=0.8, max_weight=2.0)
+    torch.testing.assert_close(floored, torch.tensor([0.8, 2.0, 2.0, 1.0]))
+
+
+def test_batch_confidence_is_one_ratio_of_masked_means():  # the authors' public code's form of Eq. 14
+    d_fake = torch.tensor([0.2, 0.4, 0.9])
+    d_real = torch.tensor([0.5, 0.7, 0.1])
+    mask = torch.tensor([1.0, 1.0, 0.0])  # the last sample has no pair: out of the means, weight 1
+    w = losses.confidence_weight(d_fake, d_real, mask, d_min=1e-3, min_weight=0.0, max_weight=10.0, form="batch")
+    torch.testing.assert_close(w, torch.tensor([0.5, 0.5, 1.0]))  # (0.2 + 0.4) / (0.5 + 0.7)
+    w = losses.confidence_weight(d_fake, d_real, mask, d_min=1e-3, min_weight=0.6, max_weight=10.0, form="batch")
+    torch.testing.assert_close(w, torch.tensor([0.6, 0.6, 1.0]))
 
 
 def test_actor_loss_combines_the_eq17_terms():
