@@ -47,6 +47,10 @@ META_MAX_EPISODE_STEPS = "dmgdp.max_episode_steps"  # the time limit the trainin
 META_REF_SCORES = "dmgdp.ref_scores"  # JSON [random, expert] returns for the normalised score
 META_OOD_QUANTILES = "dmgdp.ood_quantiles"  # JSON {"q01": .., "q05": .., "q50": ..} of D over the training pairs
 META_OOD_THRESHOLD = "dmgdp.ood_threshold"  # default alarm threshold: the 1 % quantile
+# JSON {"low": [..], "high": [..]}: per-dimension observation bounds, the training data's min and max
+# widened by OBS_BOUNDS_MARGIN times their range on each side. Outside them the model knows nothing.
+META_OBS_BOUNDS = "dmgdp.observation_bounds"
+OBS_BOUNDS_MARGIN = 3.0
 
 REQUIRED_META = (META_CONTRACT_VERSION, META_OBS_DIM, META_ACT_DIM, META_ACTION_LOW, META_ACTION_HIGH,
                  META_N_TIMESTEPS, META_CANDIDATES, META_ALGO, META_DATASET_ID, META_CHECKPOINT_SHA256,

@@ -214,15 +214,18 @@ def torch_reference(agent, normalizer: Normalizer, action_low, action_high, obs,
     return (center + half * a_sel).numpy(), q_sel.numpy(), ood.numpy()
 
 
-def _ood_quantiles(agent, normalizer: Normalizer, dataset: str, samples: int = 20_000) -> dict | None:
-    """Quantiles of D over the training data's neighbour pairs, so users can threshold the OOD score."""
+def _training_data(dataset: str):
     from dmgdp_core.data import DatasetError, load_dataset
 
-    if agent.discriminator is None:
-        return None
     try:
-        t, _ = load_dataset(dataset)
+        return load_dataset(dataset)[0]
     except DatasetError:
+        return None
+
+
+def _ood_quantiles(agent, normalizer: Normalizer, t, samples: int = 20_000) -> dict | None:
+    """Quantiles of D over the training data's neighbour pairs, so users can threshold the OOD score."""
+    if agent.discriminator is None or t is None:
         return None
     idx = np.flatnonzero(t.has_next)
     idx = np.random.default_rng(0).choice(idx, min(samples, len(idx)), replace=False)
@@ -232,6 +235,14 @@ def _ood_quantiles(agent, normalizer: Normalizer, dataset: str, samples: int = 2
                                 torch.from_numpy(normalizer.normalize(t.next_observations[idx])),
                                 torch.from_numpy(t.next_actions[idx])).numpy()
     return {f"q{p:02d}": float(np.quantile(d, p / 100)) for p in (1, 5, 50)}
+
+
+def observation_bounds(observations: np.ndarray, margin: float = C.OBS_BOUNDS_MARGIN) -> dict:
+    """The data's per-dimension min and max, each pushed out by `margin` times the range (at least
+    `margin` times 1e-3 for a constant dimension): a real state of the same robot stays far inside."""
+    low, high = observations.min(axis=0).astype(np.float64), observations.max(axis=0).astype(np.float64)
+    span = np.maximum(high - low, 1e-3)
+    return {"low": (low - margin * span).tolist(), "high": (high + margin * span).tolist()}
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int = 1, verify: bool = False,
@@ -249,7 +260,8 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
     model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", OPSET)],
                                    producer_name="dmgdp")
     model.ir_version = 8
-    quantiles = _ood_quantiles(agent, normalizer, payload["config"]["dataset"])
+    data = _training_data(payload["config"]["dataset"])
+    quantiles = _ood_quantiles(agent, normalizer, data)
     eval_summary = payload.get("eval") or {}
     meta = {
         C.META_CONTRACT_VERSION: C.CONTRACT_VERSION, C.META_OBS_DIM: str(agent.obs_dim),
@@ -265,6 +277,8 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
         C.META_REF_SCORES: json.dumps(reference_scores(info.get("env_id"), info.get("ref_min_score"),
                                                        info.get("ref_max_score"))),
     }
+    if data is not None:
+        meta[C.META_OBS_BOUNDS] = json.dumps(observation_bounds(data.observations))
     if quantiles:
         meta[C.META_OOD_QUANTILES] = json.dumps(quantiles)
         meta[C.META_OOD_THRESHOLD] = str(quantiles["q01"])

@@ -3,12 +3,16 @@
     policy = PolicyRuntime("policy.onnx", obs_dim=17, act_dim=6, seed=0)
     out = policy.act(observation)        # out.action, out.q_value, out.ood_score
 
-The runtime checks the model's metadata against what the caller expects, owns the noise generator,
-and validates every observation (shape, dtype, finite values) before it reaches the graph.
+The runtime checks a model against itself before it serves (metadata against the graph's declared
+shapes, an optional sha256 of the file, one trial inference), checks it against what the caller
+expects, owns the noise generator, and validates every observation (shape, dtype, finite values)
+before it reaches the graph. Observations outside the model's bounds (`out_of_bounds`) are refused,
+clipped or allowed; an out-of-bounds observation always scores 0 as OOD, whatever D says.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +31,13 @@ class ObservationError(ValueError):
     """An observation (or previous action) of the wrong shape or with NaN / Inf values."""
 
 
+class OutOfBoundsObservation(ObservationError):
+    """A finite observation outside the model's observation bounds (with out_of_bounds="reject")."""
+
+
+OUT_OF_BOUNDS = ("reject", "clip", "allow")
+
+
 @dataclass
 class PolicyOutput:
     action: np.ndarray  # [act_dim] (or [B, act_dim] for batched input), environment units
@@ -36,10 +47,17 @@ class PolicyOutput:
 
 class PolicyRuntime:
     def __init__(self, path: str | Path, *, obs_dim: int | None = None, act_dim: int | None = None,
-                 action_low=None, action_high=None, seed: int | None = None, threads: int = 1):
+                 action_low=None, action_high=None, seed: int | None = None, threads: int = 1,
+                 expect_sha256: str | None = None, out_of_bounds: str = "reject"):
         self.path = Path(path)
         if not self.path.is_file():
             raise ModelError(f"model {self.path} does not exist")
+        if out_of_bounds not in OUT_OF_BOUNDS:
+            raise ValueError(f"out_of_bounds must be one of {list(OUT_OF_BOUNDS)}, got {out_of_bounds!r}")
+        self.out_of_bounds = out_of_bounds
+        self.sha256 = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        if expect_sha256 and expect_sha256.lower() != self.sha256:
+            raise ModelError(f"model {self.path} has sha256 {self.sha256}, expected {expect_sha256.lower()}")
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
@@ -50,7 +68,9 @@ class PolicyRuntime:
             raise ModelError(f"model {self.path} could not be loaded by onnxruntime: {exc}") from None
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
         self._check_contract()
+        self._check_graph_shapes()
         self._check_expected(obs_dim, act_dim, action_low, action_high)
+        self._trial_inference()
         self.rng = np.random.default_rng(seed)
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -68,19 +88,69 @@ class PolicyRuntime:
         if inputs != list(C.INPUTS) or outputs != list(C.OUTPUTS):
             raise ModelError(f"model {self.path} has inputs {inputs} and outputs {outputs}, expected "
                              f"{list(C.INPUTS)} and {list(C.OUTPUTS)}")
-        self.obs_dim = int(self.metadata[C.META_OBS_DIM])
-        self.act_dim = int(self.metadata[C.META_ACT_DIM])
-        self.n_timesteps = int(self.metadata[C.META_N_TIMESTEPS])
-        self.candidates = int(self.metadata[C.META_CANDIDATES])
-        self.action_low = np.asarray(json.loads(self.metadata[C.META_ACTION_LOW]), np.float32)
-        self.action_high = np.asarray(json.loads(self.metadata[C.META_ACTION_HIGH]), np.float32)
-        threshold = self.metadata.get(C.META_OOD_THRESHOLD)
-        self.ood_threshold = float(threshold) if threshold else None
+        try:
+            self.obs_dim = int(self.metadata[C.META_OBS_DIM])
+            self.act_dim = int(self.metadata[C.META_ACT_DIM])
+            self.n_timesteps = int(self.metadata[C.META_N_TIMESTEPS])
+            self.candidates = int(self.metadata[C.META_CANDIDATES])
+            self.action_low = np.asarray(json.loads(self.metadata[C.META_ACTION_LOW]), np.float32)
+            self.action_high = np.asarray(json.loads(self.metadata[C.META_ACTION_HIGH]), np.float32)
+            threshold = self.metadata.get(C.META_OOD_THRESHOLD)
+            self.ood_threshold = float(threshold) if threshold else None
+            bounds = json.loads(self.metadata.get(C.META_OBS_BOUNDS) or "null")
+            self.obs_low, self.obs_high = ((np.asarray(bounds["low"], np.float32), np.asarray(bounds["high"], np.float32))
+                                           if bounds else (None, None))
+        except (ValueError, TypeError, KeyError) as exc:
+            raise ModelError(f"model {self.path} has unreadable metadata: {exc}") from None
+        if self.action_low.shape != (self.act_dim,) or self.action_high.shape != (self.act_dim,) \
+                or not (self.action_low <= self.action_high).all():
+            raise ModelError(f"model {self.path}: action bounds {self.action_low.tolist()}..{self.action_high.tolist()} "
+                             f"do not fit act_dim = {self.act_dim}")
+        if self.obs_low is not None and (self.obs_low.shape != (self.obs_dim,) or self.obs_high.shape != (self.obs_dim,)
+                                         or not (self.obs_low < self.obs_high).all()):
+            raise ModelError(f"model {self.path}: observation bounds do not fit obs_dim = {self.obs_dim}")
+        if self.ood_threshold is not None and not 0.0 <= self.ood_threshold <= 1.0:
+            raise ModelError(f"model {self.path}: OOD threshold {self.ood_threshold} is not in [0, 1]")
         self.env_id = self.metadata.get(C.META_ENV_ID) or None
         steps = self.metadata.get(C.META_MAX_EPISODE_STEPS)
         self.max_episode_steps = int(steps) if steps else None
         ref = json.loads(self.metadata.get(C.META_REF_SCORES) or "null")
         self.ref_scores = tuple(ref) if ref else None
+
+    def _check_graph_shapes(self) -> None:
+        """The metadata must describe the graph: every fixed dimension the graph declares is compared."""
+        want = {C.OBSERVATION: [self.obs_dim], C.NOISE: [self.candidates, self.n_timesteps + 1, self.act_dim],
+                C.PREV_OBSERVATION: [self.obs_dim], C.PREV_ACTION: [self.act_dim], C.ACTION: [self.act_dim],
+                C.Q_VALUE: [], C.OOD_SCORE: []}
+        for arg in [*self.session.get_inputs(), *self.session.get_outputs()]:
+            declared = list(arg.shape)[1:]  # after the batch dimension
+            if len(declared) != len(want[arg.name]) or any(
+                    isinstance(d, int) and d != w for d, w in zip(declared, want[arg.name])):
+                raise ModelError(f"model {self.path}: the graph's {arg.name} has shape {list(arg.shape)}, the metadata "
+                                 f"says [batch, {', '.join(map(str, want[arg.name]))}] (obs_dim {self.obs_dim}, act_dim "
+                                 f"{self.act_dim}, K = {self.candidates}, N = {self.n_timesteps})")
+
+    def _trial_inference(self) -> None:
+        """One inference on a fixed observation before serving: the outputs must have the declared shapes,
+        be finite, and the action must lie within the bounds."""
+        obs = np.zeros((1, self.obs_dim), np.float32) if self.obs_low is None else \
+            ((self.obs_low + self.obs_high) / 2)[None].astype(np.float32)
+        mid = ((self.action_low + self.action_high) / 2)[None].astype(np.float32)
+        noise = np.random.default_rng(0).standard_normal((1, self.candidates, self.n_timesteps + 1, self.act_dim),
+                                                          dtype=np.float32)
+        try:
+            action, q, ood = self.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise,
+                                                     C.PREV_OBSERVATION: obs, C.PREV_ACTION: mid})
+        except Exception as exc:  # onnxruntime's own error types
+            raise ModelError(f"model {self.path} failed its trial inference: {str(exc).splitlines()[0]}") from None
+        if action.shape != (1, self.act_dim) or np.shape(q) != (1,) or np.shape(ood) != (1,):
+            raise ModelError(f"model {self.path}: trial inference returned shapes {action.shape}, {np.shape(q)}, "
+                             f"{np.shape(ood)}")
+        if not (np.isfinite(action).all() and np.isfinite(q).all() and np.isfinite(ood).all()):
+            raise ModelError(f"model {self.path}: trial inference returned non-finite values")
+        tol = 1e-4 * np.maximum(1.0, np.abs(self.action_high - self.action_low))
+        if (action < self.action_low - tol).any() or (action > self.action_high + tol).any():
+            raise ModelError(f"model {self.path}: trial action {action[0].tolist()} lies outside the action bounds")
 
     def _check_expected(self, obs_dim, act_dim, action_low, action_high) -> None:
         for name, want, have in (("obs_dim", obs_dim, self.obs_dim), ("act_dim", act_dim, self.act_dim)):
@@ -95,7 +165,7 @@ class PolicyRuntime:
     def provenance(self) -> dict[str, str]:
         keys = (C.META_ALGO, C.META_DATASET_ID, C.META_ENV_ID, C.META_TRAINING_STEPS, C.META_EVAL_SCORE,
                 C.META_CHECKPOINT_SHA256)
-        return {k.split(".", 1)[1]: self.metadata.get(k, "") for k in keys}
+        return {**{k.split(".", 1)[1]: self.metadata.get(k, "") for k in keys}, "model_sha256": self.sha256}
 
     # ------------------------------------------------------------------ acting
     def _as_batch(self, name: str, value, dim: int) -> np.ndarray:
@@ -111,9 +181,29 @@ class PolicyRuntime:
         return batch
 
     def validate_observation(self, observation) -> np.ndarray:
-        """The observation as float32 [obs_dim] or [B, obs_dim]; ObservationError when it cannot be served."""
+        """The observation as float32 [obs_dim] or [B, obs_dim]; ObservationError when it cannot be served
+        (OutOfBoundsObservation outside the bounds with out_of_bounds="reject")."""
         batch = self._as_batch("observation", observation, self.obs_dim)
+        self._bounded(batch)  # raises with out_of_bounds="reject"; `act` clips with "clip"
         return batch[0] if np.ndim(observation) == 1 else batch
+
+    def in_bounds(self, batch: np.ndarray) -> np.ndarray:
+        """[B] bool: every dimension within the model's observation bounds (True without bounds)."""
+        if self.obs_low is None:
+            return np.ones(len(batch), bool)
+        return ((batch >= self.obs_low) & (batch <= self.obs_high)).all(axis=1)
+
+    def _bounded(self, batch: np.ndarray) -> np.ndarray:
+        if self.obs_low is None or self.out_of_bounds == "allow":
+            return batch
+        inside = self.in_bounds(batch)
+        if inside.all():
+            return batch
+        if self.out_of_bounds == "clip":
+            return np.clip(batch, self.obs_low, self.obs_high)
+        dims = np.flatnonzero(((batch < self.obs_low) | (batch > self.obs_high)).any(axis=0))
+        raise OutOfBoundsObservation(f"observation outside the model's bounds in dimensions {dims.tolist()[:8]} "
+                                     f"(the training data's range widened {C.OBS_BOUNDS_MARGIN:g}x on each side)")
 
     def compatible_with(self, other: "PolicyRuntime") -> str | None:
         """Why `other` cannot replace this model on the same robot (None when it can)."""
@@ -132,7 +222,8 @@ class PolicyRuntime:
     def act(self, observation, prev_observation=None, prev_action=None) -> PolicyOutput:
         """One action per observation. Without prev_*, the previous call's observation and action are used
         (the stream of a single robot); on the first call, the observation itself and the mid-range action."""
-        obs = self._as_batch("observation", observation, self.obs_dim)
+        raw = self._as_batch("observation", observation, self.obs_dim)
+        obs = self._bounded(raw)
         if prev_observation is None and self._prev is not None and self._prev[0].shape == obs.shape:
             prev_obs, prev_act = self._prev
         else:
@@ -144,7 +235,11 @@ class PolicyRuntime:
                                          dtype=np.float32)
         action, q, ood = self.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise,
                                                  C.PREV_OBSERVATION: prev_obs, C.PREV_ACTION: prev_act})
-        self._prev = (obs, action)
+        # A non-finite output is never kept as the previous action (it would poison the next OOD pair),
+        # and a NaN OOD score, or any observation outside the bounds (even clipped), scores 0.
+        finite = np.isfinite(action).all(axis=1)
+        self._prev = (obs, action) if finite.all() else None
+        ood = np.where(np.isfinite(ood) & self.in_bounds(raw), ood, 0.0).astype(np.float32)
         if np.ndim(observation) == 1:
             return PolicyOutput(action[0], float(q[0]), float(ood[0]))
         return PolicyOutput(action, q, ood)

@@ -28,6 +28,10 @@ class JointStateReader:
         unknown = [f for f in fields if f not in JOINT_STATE_FIELDS]
         if unknown or not fields:
             raise ValueError(f"joint_state_fields must be a non-empty list of {JOINT_STATE_FIELDS}, got {fields}")
+        for what, names in (("joint_names", joint_names), ("joint_state_fields", fields)):
+            repeated = sorted({n for n in names if list(names).count(n) > 1})
+            if repeated:
+                raise ValueError(f"{what} names {repeated} more than once")
         self.joint_names, self.fields = list(joint_names), list(fields)
 
     @property
@@ -36,6 +40,9 @@ class JointStateReader:
 
     def __call__(self, msg) -> np.ndarray:
         index = {name: i for i, name in enumerate(msg.name)}
+        if len(index) != len(msg.name):
+            repeated = sorted({n for n in msg.name if list(msg.name).count(n) > 1})
+            raise MalformedObservation(f"joint_state names joints {repeated} more than once")
         missing = [j for j in self.joint_names if j not in index]
         if missing:
             raise MalformedObservation(f"joint_state lacks joints {missing}")

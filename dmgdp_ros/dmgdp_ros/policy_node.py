@@ -13,6 +13,7 @@ Only numpy and onnxruntime do the work here (through `export.runtime`): never to
 
 from __future__ import annotations
 
+import os
 import time
 from collections import Counter, deque
 
@@ -22,25 +23,29 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
-from export.runtime import ModelError, ObservationError, PolicyRuntime
+from export.runtime import OUT_OF_BOUNDS, ModelError, ObservationError, OutOfBoundsObservation, PolicyRuntime
 
 from .observations import OBSERVATION_TYPES, JointStateReader, MalformedObservation, from_multi_array
 
 MODES = ("event", "timer")
 TIMEOUT_ACTIONS = ("zero", "hold")
 RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
+MAX_RATE_HZ = 10_000.0
+MAX_QOS_DEPTH = 1000
+MAX_PERIOD_S = 3600.0
 LATENCY_WINDOW = 1000  # inferences kept for the p50 / p99 in diagnostics
 WARN_EVERY_S = 5.0  # throttle for repeated warnings
 
-# name: (default, type, description). Only model_path may change while the node runs.
+# name: (default, type, description). Only model_path and model_sha256 may change while the node runs.
 PARAMETERS = {
     "model_path": ("", ParameterType.PARAMETER_STRING,
                    "exported DMGDP policy (.onnx); set at runtime to swap models (checked for compatibility)"),
+    "model_sha256": ("", ParameterType.PARAMETER_STRING,
+                     "when set, the model file's sha256 must equal it (start-up and reloads; the model card lists it)"),
     "observation_topic": ("observation", ParameterType.PARAMETER_STRING, "topic of the observations"),
     "action_topic": ("action", ParameterType.PARAMETER_STRING,
                      "topic of the actions (std_msgs/Float64MultiArray), e.g. /<controller>/commands"),
@@ -52,24 +57,52 @@ PARAMETERS = {
                            "joint_state only: which fields, concatenated in this order"),
     "mode": ("event", ParameterType.PARAMETER_STRING,
              "event: one action per observation; timer: act at rate_hz on the latest observation"),
-    "rate_hz": (50.0, ParameterType.PARAMETER_DOUBLE, "timer mode: actions per second"),
+    "rate_hz": (50.0, ParameterType.PARAMETER_DOUBLE, f"timer mode: actions per second, in (0, {MAX_RATE_HZ:g}]"),
     "qos_reliability": ("reliable", ParameterType.PARAMETER_STRING, "reliable or best_effort"),
-    "qos_depth": (1, ParameterType.PARAMETER_INTEGER, "history depth of the observation and action topics"),
+    "qos_depth": (1, ParameterType.PARAMETER_INTEGER, f"history depth of the observation and action topics, 1..{MAX_QOS_DEPTH}"),
     "observation_timeout_s": (0.5, ParameterType.PARAMETER_DOUBLE,
                               "after this long without a valid observation, publish the safe action once"),
     "on_timeout": ("zero", ParameterType.PARAMETER_STRING,
                    "safe action: zero (clipped into the action bounds) or hold (the last action)"),
+    "out_of_bounds": ("reject", ParameterType.PARAMETER_STRING,
+                      "observations outside the model's bounds: reject (drop and count; the watchdog sends the "
+                      "safe action), clip (into the bounds, OOD score 0) or allow"),
     "candidates": (0, ParameterType.PARAMETER_INTEGER,
                    "actions sampled per observation; 0 takes the model's K, any other value must equal it"),
-    "seed": (0, ParameterType.PARAMETER_INTEGER, "seed of the diffusion noise"),
-    "threads": (1, ParameterType.PARAMETER_INTEGER, "onnxruntime intra-op threads"),
-    "diagnostics_period_s": (1.0, ParameterType.PARAMETER_DOUBLE, "period of /diagnostics"),
+    "seed": (0, ParameterType.PARAMETER_INTEGER, "seed of the diffusion noise, >= 0"),
+    "threads": (1, ParameterType.PARAMETER_INTEGER, "onnxruntime intra-op threads, 1..the CPU count"),
+    "diagnostics_period_s": (1.0, ParameterType.PARAMETER_DOUBLE, "period of /diagnostics, > 0"),
 }
+RUNTIME_PARAMETERS = ("model_path", "model_sha256")
 
 
 def _choice(name: str, value: str, choices) -> str:
     if value not in choices:
         raise ValueError(f"parameter {name} must be one of {list(choices)}, got {value!r}")
+    return value
+
+
+def _typed(name: str, value, ptype: int):
+    """A parameter value as its declared type, accepting what users write: an integer for a double
+    (`rate_hz:=5`). Anything else is a ValueError naming the parameter."""
+    if ptype == ParameterType.PARAMETER_DOUBLE and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    expected = {ParameterType.PARAMETER_STRING: str, ParameterType.PARAMETER_DOUBLE: float,
+                ParameterType.PARAMETER_INTEGER: int, ParameterType.PARAMETER_STRING_ARRAY: list}[ptype]
+    if ptype == ParameterType.PARAMETER_STRING_ARRAY and value is not None and not isinstance(value, str):
+        value = list(value)
+    if not isinstance(value, expected) or isinstance(value, bool):
+        raise ValueError(f"parameter {name} must be a {expected.__name__}, got {value!r}")
+    if expected is list and not all(isinstance(v, str) for v in value):
+        raise ValueError(f"parameter {name} must be a list of strings, got {value!r}")
+    return value
+
+
+def _in_range(name: str, value, low, high, open_low: bool = False):
+    """value within [low, high] ((low, high] with open_low), finite; else a ValueError naming it."""
+    ok = np.isfinite(value) and (value > low if open_low else value >= low) and value <= high
+    if not ok:
+        raise ValueError(f"parameter {name} must be in {'(' if open_low else '['}{low:g}, {high:g}], got {value!r}")
     return value
 
 
@@ -79,14 +112,19 @@ class PolicyNode(Node):
         p = self._declare_parameters()
         self.mode = _choice("mode", p["mode"], MODES)
         self.on_timeout = _choice("on_timeout", p["on_timeout"], TIMEOUT_ACTIONS)
-        self.timeout_s = float(p["observation_timeout_s"])
-        self.seed, self.threads, self.candidates = int(p["seed"]), int(p["threads"]), int(p["candidates"])
-        if self.timeout_s <= 0 or p["rate_hz"] <= 0 or p["qos_depth"] < 1 or self.threads < 1:
-            raise ValueError("observation_timeout_s and rate_hz must be > 0, qos_depth and threads >= 1")
+        self.out_of_bounds = _choice("out_of_bounds", p["out_of_bounds"], OUT_OF_BOUNDS)
+        self.timeout_s = _in_range("observation_timeout_s", p["observation_timeout_s"], 0.0, MAX_PERIOD_S, open_low=True)
+        rate_hz = _in_range("rate_hz", p["rate_hz"], 0.0, MAX_RATE_HZ, open_low=True)
+        diagnostics_period_s = _in_range("diagnostics_period_s", p["diagnostics_period_s"], 0.0, MAX_PERIOD_S,
+                                         open_low=True)
+        qos_depth = _in_range("qos_depth", p["qos_depth"], 1, MAX_QOS_DEPTH)
+        self.threads = _in_range("threads", p["threads"], 1, os.cpu_count() or 1)
+        self.seed = _in_range("seed", p["seed"], 0, 2**63 - 1)
+        self.candidates = _in_range("candidates", p["candidates"], 0, 1_000_000)
         if not p["model_path"]:
             raise ValueError("parameter model_path is required (an exported .onnx policy)")
 
-        self.runtime = self._load_model(p["model_path"])
+        self.runtime = self._load_model(p["model_path"], p["model_sha256"])
         self._read = self._make_reader(p)
         self.counters: Counter[str] = Counter()
         self._latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
@@ -95,17 +133,18 @@ class PolicyNode(Node):
         self._stale = False
         self._last_action: np.ndarray | None = None
         self._last_ood: float | None = None
+        self._outside_bounds = False
 
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(p["qos_depth"]),
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=qos_depth,
                          reliability=RELIABILITY[_choice("qos_reliability", p["qos_reliability"], RELIABILITY)])
         self.action_pub = self.create_publisher(Float64MultiArray, p["action_topic"], qos)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
         self.create_subscription(msg_type, p["observation_topic"], self._on_observation, qos)
         if self.mode == "timer":
-            self.create_timer(1.0 / p["rate_hz"], self._on_timer)
+            self.create_timer(1.0 / rate_hz, self._on_timer)
         self.create_timer(min(self.timeout_s / 5.0, 0.1), self._on_watchdog)
-        self.create_timer(float(p["diagnostics_period_s"]), self._on_diagnostics)
+        self.create_timer(diagnostics_period_s, self._on_diagnostics)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f"serving {self.runtime.path} ({self.runtime.provenance['algo']}, obs {self.runtime.obs_dim}, "
@@ -116,16 +155,18 @@ class PolicyNode(Node):
     def _declare_parameters(self) -> dict:
         values = {}
         for name, (default, ptype, description) in PARAMETERS.items():
-            descriptor = ParameterDescriptor(type=ptype, description=description, read_only=name != "model_path")
-            # an empty list carries no type, so empty-list parameters are declared by type (unset means [])
-            initial = Parameter.Type.STRING_ARRAY if default == [] else default
-            values[name] = self.declare_parameter(name, initial, descriptor).value
-            if values[name] is None:
-                values[name] = default
+            # dynamic typing: rclpy would refuse `rate_hz:=5` (an integer) with a traceback; _typed accepts
+            # it as a rate and refuses what is really of the wrong type with a one-line message
+            descriptor = ParameterDescriptor(type=ptype, description=description, dynamic_typing=True,
+                                             read_only=name not in RUNTIME_PARAMETERS)
+            value = self.declare_parameter(name, default, descriptor).value
+            values[name] = default if value is None else _typed(name, value, ptype)
         return values
 
-    def _load_model(self, path: str) -> PolicyRuntime:
-        runtime = PolicyRuntime(path, seed=self.seed, threads=self.threads)
+    def _load_model(self, path: str, sha256: str = "") -> PolicyRuntime:
+        # The runtime checks the file against itself (metadata vs graph, a trial inference) and its sha256.
+        runtime = PolicyRuntime(path, seed=self.seed, threads=self.threads, expect_sha256=sha256 or None,
+                                out_of_bounds=self.out_of_bounds)
         if self.candidates not in (0, runtime.candidates):
             raise ModelError(f"model {path} samples K = {runtime.candidates} candidates per action, "
                              f"the candidates parameter asks for {self.candidates}")
@@ -148,11 +189,15 @@ class PolicyNode(Node):
             values = self._read(msg)
             observation = self.runtime.validate_observation(values)
         except (MalformedObservation, ObservationError) as exc:
-            reason = "dropped_nonfinite" if "NaN" in str(exc) else "dropped_malformed"
+            reason = ("dropped_out_of_bounds" if isinstance(exc, OutOfBoundsObservation)
+                      else "dropped_nonfinite" if "NaN" in str(exc) else "dropped_malformed")
             self.counters[reason] += 1
             self.get_logger().warning(f"observation dropped ({self.counters[reason]} {reason} so far): {exc}",
                                       throttle_duration_sec=WARN_EVERY_S)
             return
+        self._outside_bounds = not self.runtime.in_bounds(np.atleast_2d(observation))[0]
+        if self._outside_bounds:  # out_of_bounds clip or allow: served, counted, flagged
+            self.counters["served_out_of_bounds"] += 1
         self._latest, self._last_obs_time = observation, self.get_clock().now()
         if self._stale:
             self._stale = False
@@ -177,21 +222,27 @@ class PolicyNode(Node):
                                       f"({self.on_timeout}) once; silent until observations return")
 
     def _on_set_parameters(self, params) -> SetParametersResult:
-        for param in params:
-            if param.name != "model_path":
-                continue
-            try:
-                candidate = self._load_model(param.value)
-                reason = self.runtime.compatible_with(candidate)
-            except (ModelError, ValueError) as exc:
-                reason = str(exc)
-            if reason:
-                self.counters["reloads_refused"] += 1
-                self.get_logger().error(f"model {param.value} refused, still serving {self.runtime.path}: {reason}")
-                return SetParametersResult(successful=False, reason=reason)
-            self.runtime = candidate  # one reference swap: the next callback uses the new model
-            self.counters["reloads"] += 1
-            self.get_logger().info(f"now serving {candidate.path} ({candidate.provenance})")
+        """A new model_path (and model_sha256, set together to change a pinned model) is loaded, checked
+        against itself and against the serving model, and swapped in only if all of that holds."""
+        changed = {p.name: p.value for p in params if p.name in RUNTIME_PARAMETERS}
+        if not changed:
+            return SetParametersResult(successful=True)
+        path = changed.get("model_path", str(self.runtime.path))
+        sha256 = changed.get("model_sha256", self.get_parameter("model_sha256").value)
+        try:
+            path, sha256 = _typed("model_path", path, ParameterType.PARAMETER_STRING), \
+                _typed("model_sha256", sha256 or "", ParameterType.PARAMETER_STRING)
+            candidate = self._load_model(path, sha256)
+            reason = self.runtime.compatible_with(candidate)
+        except (ModelError, ValueError) as exc:
+            reason = str(exc)
+        if reason:
+            self.counters["reloads_refused"] += 1
+            self.get_logger().error(f"model {path} refused, still serving {self.runtime.path}: {reason}")
+            return SetParametersResult(successful=False, reason=reason)
+        self.runtime = candidate  # one reference swap: the next callback uses the new model
+        self.counters["reloads"] += 1
+        self.get_logger().info(f"now serving {candidate.path} ({candidate.provenance})")
         return SetParametersResult(successful=True)
 
     def _on_diagnostics(self) -> None:
@@ -199,18 +250,22 @@ class PolicyNode(Node):
         if self._last_obs_time is None:
             message = "waiting for observations"
         threshold = self.runtime.ood_threshold
-        if threshold is not None and self._last_ood is not None and self._last_ood < threshold:
+        if threshold is not None and self._last_ood is not None and not self._last_ood >= threshold:  # NaN too
             level, message = DiagnosticStatus.WARN, f"out of distribution: D = {self._last_ood:.3g} < {threshold:.3g}"
+        if self._outside_bounds:
+            level, message = DiagnosticStatus.WARN, f"observation outside the model's bounds ({self.out_of_bounds})"
         if self._stale:
             level, message = DiagnosticStatus.WARN, f"no observation for more than {self.timeout_s} s"
         latency = np.percentile(self._latency_us, [50, 99]) if self._latency_us else (float("nan"),) * 2
         values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
                   **{k: str(self.counters[k]) for k in ("received", "processed", "dropped_malformed",
-                                                        "dropped_nonfinite", "nonfinite_actions", "timeouts",
+                                                        "dropped_nonfinite", "dropped_out_of_bounds",
+                                                        "served_out_of_bounds",
+                                                        "nonfinite_actions", "inference_errors", "timeouts",
                                                         "reloads", "reloads_refused")},
                   "ood_score": "" if self._last_ood is None else f"{self._last_ood:.6g}",
                   "ood_threshold": "" if threshold is None else f"{threshold:.6g}",
-                  "model_path": str(self.runtime.path), "mode": self.mode,
+                  "model_path": str(self.runtime.path), "mode": self.mode, "out_of_bounds": self.out_of_bounds,
                   **{f"model.{k}": v for k, v in self.runtime.provenance.items()}}
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: policy", message=message,
                                   hardware_id=self.runtime.provenance["checkpoint_sha256"][:16],
@@ -221,7 +276,16 @@ class PolicyNode(Node):
     # ------------------------------------------------------------------ acting
     def _act(self, observation: np.ndarray) -> None:
         start = time.perf_counter()
-        out = self.runtime.act(observation)
+        try:
+            out = self.runtime.act(observation)
+        except Exception as exc:  # onnxruntime's own types, or anything else: the robot gets the safe action
+            self.counters["inference_errors"] += 1
+            self.runtime.reset()
+            self._publish(self._safe_action())
+            self.get_logger().error(f"inference failed ({self.counters['inference_errors']} so far), published the "
+                                    f"safe action ({self.on_timeout}): {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+                                    throttle_duration_sec=WARN_EVERY_S)
+            return
         self._latency_us.append((time.perf_counter() - start) * 1e6)
         self._last_ood = float(out.ood_score)
         if not np.isfinite(out.action).all():

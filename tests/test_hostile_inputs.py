@@ -1,0 +1,235 @@
+"""Hostile models and inputs (issue 20): a model is checked against itself before it serves, extreme
+observations never reach an actuator at full scale, and every node parameter is validated."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+
+from export import contract as C
+from export.onnx_export import export_checkpoint, observation_bounds
+from export.runtime import ModelError, OutOfBoundsObservation, PolicyRuntime
+from tests.test_export import train_tiny
+
+OBS_DIM = 7
+
+
+def edited(model: onnx.ModelProto, path, **meta) -> str:
+    """A copy of `model` with metadata keys replaced (what a careless or hostile user hands the node)."""
+    copy = onnx.ModelProto()
+    copy.CopyFrom(model)
+    props = {p.key: p.value for p in copy.metadata_props}
+    props.update(meta)
+    del copy.metadata_props[:]
+    onnx.helper.set_model_props(copy, props)
+    onnx.save(copy, str(path))
+    return str(path)
+
+
+def nan_on_negative(model: onnx.ModelProto, path) -> str:
+    """A copy of `model` whose action is NaN whenever an observation component is negative (a model
+    that goes wrong on some inputs): action = action + (0 * sqrt(observation)) @ 0."""
+    copy = onnx.ModelProto()
+    copy.CopyFrom(model)
+    graph = copy.graph
+    last = next(n for n in graph.node if C.ACTION in n.output)
+    last.output[list(last.output).index(C.ACTION)] = "action_raw"
+    act_dim = int({p.key: p.value for p in copy.metadata_props}[C.META_ACT_DIM])
+    graph.initializer.extend([onnx.numpy_helper.from_array(np.zeros((OBS_DIM, act_dim), np.float32), "zeros_sa"),
+                              onnx.numpy_helper.from_array(np.zeros((), np.float32), "zero")])
+    graph.node.extend([
+        onnx.helper.make_node("Sqrt", [C.OBSERVATION], ["obs_sqrt"]),
+        onnx.helper.make_node("Mul", ["obs_sqrt", "zero"], ["nan_or_zero"]),
+        onnx.helper.make_node("MatMul", ["nan_or_zero", "zeros_sa"], ["poison"]),
+        onnx.helper.make_node("Add", ["action_raw", "poison"], [C.ACTION]),
+    ])
+    onnx.save(copy, str(path))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    root = tmp_path_factory.mktemp("hostile")
+    paths = {"k4": root / "k4.onnx", "k1": root / "k1.onnx"}
+    ckpt = train_tiny(root / "run")
+    export_checkpoint(ckpt, paths["k4"], candidates=4)
+    export_checkpoint(ckpt, paths["k1"], candidates=1)
+    base = onnx.load(str(paths["k1"]))
+    bounds = json.dumps({"low": [-2.0] * OBS_DIM, "high": [2.0] * OBS_DIM})
+    paths["bounded"] = edited(base, root / "bounded.onnx", **{C.META_OBS_BOUNDS: bounds})
+    paths["n4"] = edited(base, root / "n4.onnx", **{C.META_N_TIMESTEPS: "4"})  # the graph has N = 5
+    paths["k7"] = edited(onnx.load(str(paths["k4"])), root / "k7.onnx", **{C.META_CANDIDATES: "7"})
+    paths["act2"] = edited(base, root / "act2.onnx", **{C.META_ACT_DIM: "2", C.META_ACTION_LOW: "[-1, -1]",
+                                                         C.META_ACTION_HIGH: "[1, 1]"})
+    paths["garbled"] = edited(base, root / "garbled.onnx", **{C.META_ACTION_LOW: "[-1, oops"})
+    paths["nan"] = nan_on_negative(base, root / "nan.onnx")
+    return {k: str(v) for k, v in paths.items()}
+
+
+@pytest.mark.parametrize("name, message", [("n4", "the graph's noise has shape"), ("k7", "the graph's noise"),
+                                           ("act2", "the graph's"), ("garbled", "unreadable metadata")])
+def test_metadata_that_disagrees_with_the_graph_is_refused_at_load(models, name, message):
+    with pytest.raises(ModelError, match=message):
+        PolicyRuntime(models[name])
+
+
+def test_sha256_is_checked_when_expected(models):
+    runtime = PolicyRuntime(models["k1"])
+    assert PolicyRuntime(models["k1"], expect_sha256=runtime.sha256.upper()).sha256 == runtime.sha256
+    with pytest.raises(ModelError, match="expected 00"):
+        PolicyRuntime(models["k1"], expect_sha256="00" * 32)
+    assert runtime.provenance["model_sha256"] == runtime.sha256
+
+
+@pytest.mark.parametrize("scale", [10.0, 1e3, 1e30])
+def test_extreme_observations_are_refused_clipped_or_scored_zero(models, scale):
+    obs = np.full(OBS_DIM, scale)
+    with pytest.raises(OutOfBoundsObservation, match="outside the model's bounds"):
+        PolicyRuntime(models["bounded"]).validate_observation(obs)
+    clipped = PolicyRuntime(models["bounded"], seed=0, out_of_bounds="clip").act(obs)
+    at_bound = PolicyRuntime(models["bounded"], seed=0, out_of_bounds="allow").act(np.full(OBS_DIM, 2.0))
+    np.testing.assert_allclose(clipped.action, at_bound.action, rtol=0, atol=1e-6)  # served as the bound
+    assert clipped.ood_score == 0.0 and at_bound.ood_score > 0.0  # clipped, so it is out of distribution
+    assert PolicyRuntime(models["bounded"], seed=0, out_of_bounds="allow").act(obs).ood_score == 0.0
+
+
+def test_a_non_finite_output_is_never_kept_as_the_previous_action(models):
+    runtime = PolicyRuntime(models["nan"], seed=0)
+    assert np.isfinite(runtime.act(np.zeros(OBS_DIM)).action).all() and runtime._prev is not None
+    out = runtime.act(np.full(OBS_DIM, -1.0))
+    assert np.isnan(out.action).all()
+    assert runtime._prev is None  # the next OOD pair starts afresh instead of reading NaN
+    follow = runtime.act(np.zeros(OBS_DIM))
+    assert np.isfinite(follow.action).all() and np.isfinite(follow.ood_score)
+
+
+def test_observation_bounds_widen_the_data_range():
+    data = np.array([[0.0, 5.0], [1.0, 5.0]])
+    bounds = observation_bounds(data, margin=3.0)
+    np.testing.assert_allclose(bounds["low"], [-3.0, 5.0 - 3e-3])
+    np.testing.assert_allclose(bounds["high"], [4.0, 5.0 + 3e-3])
+
+
+# ---------------------------------------------------------------------------------------------- the node
+rclpy = pytest.importorskip("rclpy")
+from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+
+from tests.ros_helpers import NodeProcess, params  # noqa: E402
+from tests.test_policy_node import OBS, _set_model, node_env, ros, start  # noqa: E402,F401
+
+
+def _set(probe, **values):
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    client = AsyncParameterClient(probe.node, "policy_node")
+    assert client.wait_for_services(10.0)
+    future = client.set_parameters_atomically([Parameter(k, value=v) for k, v in values.items()])
+    rclpy.spin_until_future_complete(probe.node, future, timeout_sec=10.0)
+    result = future.result().result
+    return result.successful, result.reason
+
+
+BAD_PARAMETERS = [
+    (dict(threads=100_000), "threads must be in [1"),
+    (dict(diagnostics_period_s=0.0), "diagnostics_period_s must be in (0"),
+    (dict(diagnostics_period_s=-1.0), "diagnostics_period_s must be in (0"),
+    (dict(mode="timer", rate_hz="inf"), "rate_hz must be in (0"),
+    (dict(observation_timeout_s="nan"), "observation_timeout_s must be in (0"),
+    (dict(qos_depth=0), "qos_depth must be in [1"),
+    (dict(rate_hz="fast"), "rate_hz must be a float"),
+    (dict(out_of_bounds="ignore"), "out_of_bounds must be one of"),
+    (dict(observation_type="joint_state", joint_names=["a", "b", "a", "c", "d", "e", "f"],
+          joint_state_fields=["position"]), "joint_names names ['a'] more than once"),
+]
+
+
+def test_every_bad_parameter_is_a_one_line_fatal_and_exit_1(node_env, models, tmp_path):
+    nodes = [NodeProcess("policy_node", params(model_path=models["k1"], **values), tmp_path / f"bad{i}.log",
+                         env=node_env) for i, (values, _) in enumerate(BAD_PARAMETERS)]
+    for node, (values, message) in zip(nodes, BAD_PARAMETERS):
+        assert node.proc.wait(60) == 1, (values, node.log())
+        log = node.log()
+        assert message in log and "FATAL" in log and "Traceback" not in log, (values, log)
+        assert len([line for line in log.splitlines() if line.strip()]) == 1, log
+
+
+@pytest.mark.parametrize("model, extra, message", [
+    ("n4", {}, "the graph's noise has shape"),
+    ("k1", {"model_sha256": "ab" * 32}, "expected " + "ab" * 32),
+])
+def test_a_model_that_fails_its_own_checks_never_starts(node_env, models, tmp_path, model, extra, message):
+    node = NodeProcess("policy_node", params(model_path=models[model], **extra), tmp_path / "node.log", env=node_env)
+    assert node.proc.wait(60) == 1
+    assert message in node.log() and "Traceback" not in node.log()
+
+
+def test_an_integer_rate_is_a_rate_and_a_pinned_model_reloads_only_with_its_hash(start, models):
+    pinned = PolicyRuntime(models["k1"]).sha256
+    node, probe = start(model_path=models["k1"], model_sha256=pinned, mode="timer", rate_hz=5)
+    probe.send(OBS)
+    probe.idle(1.0)
+    assert len(probe.actions) >= 2, node.log()
+    ok, reason = _set_model(probe, models["k4"])  # another file under the old pin
+    assert not ok and "sha256" in reason
+    ok, reason = _set_model(probe, models["k7"])
+    assert not ok
+    ok, reason = _set(probe, model_path=models["k4"], model_sha256=PolicyRuntime(models["k4"]).sha256)
+    assert ok, reason
+    status = probe.status_where(lambda v: v["reloads"] == "1")
+    assert status["model.model_sha256"] == PolicyRuntime(models["k4"]).sha256 and status["reloads_refused"] == "2"
+
+
+def test_metadata_lies_are_refused_on_reload_and_the_node_keeps_serving(start, models):
+    node, probe = start(model_path=models["k1"])
+    probe.request(OBS)
+    for bad in ("n4", "k7", "garbled"):
+        ok, reason = _set_model(probe, models[bad])
+        assert not ok, bad
+    probe.request(OBS)
+    assert node.alive() and probe.status_where(lambda v: v["reloads_refused"] == "3")["processed"] == "2"
+
+
+def test_extreme_observations_are_dropped_or_clipped_never_served_at_full_scale(start, models):
+    node, probe = start(model_path=models["bounded"], observation_timeout_s=0.3)
+    probe.request(OBS)
+    for scale in (10.0, 1e3, 1e30):
+        probe.send(np.full(7, scale))
+    probe.idle(1.0)
+    assert len(probe.actions) == 2  # one served, then only the watchdog's safe action
+    np.testing.assert_array_equal(probe.actions[-1], [0.0, 0.0, 0.0])
+    status = probe.status_where(lambda v: v["dropped_out_of_bounds"] == "3")
+    assert status["processed"] == "1" and status["timeouts"] == "1"
+
+
+def test_clipped_observations_are_served_as_the_bound_and_flagged(start, models):
+    node, probe = start(model_path=models["bounded"], out_of_bounds="clip")
+    probe.request(np.full(7, 1e30))
+    status = probe.status_where(lambda v: v["processed"] == "1")
+    assert float(status["ood_score"]) == 0.0 and status["served_out_of_bounds"] == "1"
+    assert status["level"] == DiagnosticStatus.WARN and "outside the model's bounds" in status["message"]
+
+
+def test_a_non_finite_model_output_never_reaches_the_action_topic(start, models):
+    node, probe = start(model_path=models["nan"])
+    probe.request(OBS * 0 + 0.5)
+    probe.send(-np.ones(7))
+    probe.idle(0.5)
+    assert len(probe.actions) == 1
+    probe.request(OBS * 0 + 0.5)
+    status = probe.status_where(lambda v: v["nonfinite_actions"] == "1")
+    assert status["processed"] == "2" and node.alive()
+
+
+def test_a_joint_state_naming_a_joint_twice_is_dropped(start, models):
+    joints = [f"j{i}" for i in range(7)]
+    node, probe = start(joint_state=True, model_path=models["k1"], observation_type="joint_state",
+                        joint_names=joints, joint_state_fields=["position"])
+    probe.send(JointState(name=joints + ["j0"], position=[0.1] * 8))
+    probe.idle(0.5)
+    assert not probe.actions
+    assert probe.status_where(lambda v: v["dropped_malformed"] == "1")["processed"] == "0"
