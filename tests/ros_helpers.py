@@ -42,7 +42,8 @@ class NodeProcess:
         self.proc = subprocess.Popen(command, stdout=self._log, stderr=subprocess.STDOUT, env=env or ros_environment())
 
     def log(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text()
 
     def alive(self) -> bool:

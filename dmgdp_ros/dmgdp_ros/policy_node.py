@@ -319,6 +319,11 @@ def main(args=None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass  # SIGINT / SIGTERM, also while starting: a clean stop
+    except Exception:
+        # A signal shuts the context down while a callback may be publishing (RCLError: "publisher's
+        # context is invalid"): that is the same clean stop. With the context alive it is a real error.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

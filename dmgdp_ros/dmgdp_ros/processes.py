@@ -1,9 +1,31 @@
-"""Stopping a node started as a subprocess: the signal a terminal would send, then SIGKILL."""
+"""Starting and stopping nodes as subprocesses: children that cannot outlive their parent, and the
+stop a terminal would send (then SIGKILL)."""
 
 from __future__ import annotations
 
+import ctypes
+import os
 import signal
 import subprocess
+import sys
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent: int):
+    """preexec_fn: the kernel sends this child SIGTERM when its parent dies, even by SIGKILL (Linux)."""
+    def set_up() -> None:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:  # the parent died before prctl took effect
+            os._exit(1)
+    return set_up
+
+
+def start_child(command: list[str], **popen_kwargs) -> subprocess.Popen:
+    """Popen whose process is stopped (SIGTERM, a clean stop for rclpy nodes) when this process dies."""
+    if sys.platform.startswith("linux"):
+        popen_kwargs["preexec_fn"] = _die_with_parent(os.getpid())
+    return subprocess.Popen(command, **popen_kwargs)
 
 
 def stop_process(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dmgdp_ros.processes import stop_process
+from dmgdp_ros.processes import start_child, stop_process
 
 BIN = Path(sys.executable).parent
 
@@ -83,9 +84,12 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     echo(f"closed loop: {Path(model).name} on {env_id}, {episodes} episode(s), {mode}, seed {seed}, "
          f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {log_dir}")
     problems: list[str] = []
+    # SIGTERM (a supervisor stopping us) ends the run like Ctrl-C: the finally below stops both nodes.
+    # Killed outright, we cannot: the children then get SIGTERM from the kernel (start_child).
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     with open(log_dir / "policy_node.log", "w") as node_log, open(log_dir / "sim_bridge.log", "w") as bridge_log:
-        node = subprocess.Popen(node_cmd, env=env, stdout=node_log, stderr=subprocess.STDOUT)
-        bridge = subprocess.Popen(bridge_cmd, env=env, stdout=bridge_log, stderr=subprocess.STDOUT)
+        node = start_child(node_cmd, env=env, stdout=node_log, stderr=subprocess.STDOUT)
+        bridge = start_child(bridge_cmd, env=env, stdout=bridge_log, stderr=subprocess.STDOUT)
         try:
             problems += _supervise(node, bridge, summary_path, echo)
         except KeyboardInterrupt:
@@ -93,6 +97,7 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
         finally:
             stop_process(bridge)
             stop_process(node)
+            signal.signal(signal.SIGTERM, previous)
     records = [json.loads(line) for line in summary_path.read_text().splitlines()] if summary_path.exists() else []
     episodes_done = [r for r in records if r["type"] == "episode"]
     run = next((r for r in records if r["type"] == "run"), {})
@@ -100,6 +105,10 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     if run.get("reason") and not episodes_done:
         problems.append(run["reason"])
     return ClosedLoopResult(episodes_done, run, problems)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _supervise(node: subprocess.Popen, bridge: subprocess.Popen, summary_path: Path, echo) -> list[str]:

@@ -1,0 +1,95 @@
+"""Clean stops (issue 20): the policy node exits 0 without a traceback when SIGINT or SIGTERM arrives
+while observations stream at 200 Hz, and `dmgdp closed-loop` never leaves its nodes behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+from tests.conftest import ROOT  # noqa: E402
+from tests.ros_helpers import NodeProcess, params, ros_environment, spin_until  # noqa: E402
+from tests.test_policy_node import models, node_env, ros  # noqa: E402,F401
+
+NODES_PER_ROUND, ROUNDS, RATE_HZ = 4, 5, 200.0
+
+
+def test_twenty_stops_under_a_200_hz_stream_exit_0_without_traceback(ros, node_env, models, tmp_path):
+    probe = rclpy.create_node("stop_probe")
+    pubs = [probe.create_publisher(Float64MultiArray, f"obs{i}", 1) for i in range(NODES_PER_ROUND)]
+    received = [0] * NODES_PER_ROUND
+    for i in range(NODES_PER_ROUND):
+        probe.create_subscription(Float64MultiArray, f"act{i}", lambda _m, i=i: received.__setitem__(i, received[i] + 1), 1)
+    msg = Float64MultiArray(data=np.linspace(-1, 1, 7).tolist())
+    probe.create_timer(1.0 / RATE_HZ, lambda: [p.publish(msg) for p in pubs])
+    try:
+        for r in range(ROUNDS):
+            nodes = [NodeProcess("policy_node", params(model_path=models["k1"], observation_topic=f"obs{i}",
+                                                       action_topic=f"act{i}", observation_timeout_s=60.0),
+                                 tmp_path / f"r{r}n{i}.log", env=node_env) for i in range(NODES_PER_ROUND)]
+            start = list(received)
+            assert spin_until(probe, lambda: all(received[i] > start[i] + 20 for i in range(NODES_PER_ROUND)), 60), \
+                [n.log() for n in nodes]
+            for i, node in enumerate(nodes):  # alternate the two signals a supervisor sends
+                node.proc.send_signal(signal.SIGINT if (r + i) % 2 else signal.SIGTERM)
+            deadline = time.monotonic() + 20
+            while any(n.alive() for n in nodes) and time.monotonic() < deadline:
+                rclpy.spin_once(probe, timeout_sec=0.005)  # keep streaming while they stop
+            for node in nodes:
+                code = node.stop()
+                log = node.log()
+                assert code == 0 and "Traceback" not in log, f"round {r}: exit {code}\n{log}"
+    finally:
+        probe.destroy_node()
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.append(int(entry))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_closed_loop_stopped_or_killed_leaves_no_node_behind(hopper_model, datasets_root, tmp_path, sig):
+    env = ros_environment({"MINARI_DATASETS_PATH": str(datasets_root), "DMGDP_ROS_DOMAIN_ID": str(150 + sig)})
+    proc = subprocess.Popen([sys.executable, "-m", "dmgdp_core.cli", "closed-loop", "--model", str(hopper_model),
+                             "--episodes", "1000", "--mode", "lockstep", "--log-dir", str(tmp_path)],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    episodes = tmp_path / "episodes.jsonl"
+    deadline = time.monotonic() + 90
+    while not (episodes.exists() and episodes.read_text().strip()):  # the loop runs: both nodes are up
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "no episode finished within 90 s"
+        time.sleep(0.2)
+    children = _children(proc.pid)
+    assert len(children) == 2, children
+    proc.send_signal(sig)
+    proc.wait(30)
+    deadline = time.monotonic() + 20
+    while any(_alive(c) for c in children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(c) for c in children), f"orphaned nodes after {sig!r}: {children}"
