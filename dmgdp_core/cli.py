@@ -69,6 +69,15 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stamp_bounds(args: argparse.Namespace) -> int:
+    from export.onnx_export import stamp_observation_bounds
+
+    r = stamp_observation_bounds(args.model)
+    print(f"wrote observation bounds into {r['model']} (sha256 {r['sha256']})")
+    print(json.dumps(r))
+    return 0
+
+
 def _upgrade_checkpoint(args: argparse.Namespace) -> int:
     from .checkpoint import upgrade_checkpoint
 
@@ -217,6 +226,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=1, help="K sampled actions, argmax over min-Q in the graph")
     p.add_argument("--verify", action="store_true", help="compare with torch first (max |diff| <= 1e-5)")
     p.set_defaults(func=_export)
+
+    p = sub.add_parser("stamp-bounds", help="write the training data's observation bounds into a model exported "
+                       "before they existed (its dataset must match the sha256 in its metadata)")
+    p.add_argument("model")
+    p.set_defaults(func=_stamp_bounds)
 
     p = sub.add_parser("upgrade-checkpoint", help="convert a format-1 checkpoint (pickled numpy state) to the "
                        "safe format 2; it unpickles the file, so only for files you trust")

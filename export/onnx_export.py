@@ -295,6 +295,38 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
     return report
 
 
+def stamp_observation_bounds(model: str | Path) -> dict:
+    """Write the observation bounds of the model's own training data into an exported model's metadata
+    (atomically), for models exported before the bounds existed. The dataset named in the metadata
+    must have the sha256 the metadata records. Stale keys that named a file (checkpoint_path) go."""
+    import onnx
+
+    from dmgdp_core.data import DatasetError, load_dataset
+
+    path = Path(model)
+    try:
+        proto = onnx.load(str(path))
+    except Exception as exc:  # onnx raises DecodeError and others for foreign files
+        raise ExportError(f"model {path} could not be read: {str(exc).splitlines()[0]}") from None
+    meta = {p.key: p.value for p in proto.metadata_props}
+    if C.META_DATASET_ID not in meta:
+        raise ExportError(f"model {path} names no training dataset ({C.META_DATASET_ID})")
+    try:
+        transitions, info = load_dataset(meta[C.META_DATASET_ID])
+    except DatasetError as exc:
+        raise ExportError(f"model {path}: {exc}") from None
+    if info.sha256 != meta.get(C.META_DATASET_SHA256):
+        raise ExportError(f"model {path} was trained on another copy of {info.dataset_id}: sha256 "
+                          f"{info.sha256[:12]} != {meta.get(C.META_DATASET_SHA256, '')[:12]}")
+    meta[C.META_OBS_BOUNDS] = json.dumps(observation_bounds(transitions.observations))
+    meta.pop("dmgdp.checkpoint_path", None)
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, meta)
+    data = proto.SerializeToString()
+    atomic_write(path, lambda f: f.write(data))
+    return {"model": str(path), "sha256": hashlib.sha256(data).hexdigest(), **json.loads(meta[C.META_OBS_BOUNDS])}
+
+
 def verify_model(model_bytes: bytes, agent, normalizer, info, candidates: int, samples: int) -> float:
     import onnxruntime as ort
 

@@ -113,6 +113,30 @@ def test_observation_bounds_widen_the_data_range():
     np.testing.assert_allclose(bounds["high"], [4.0, 5.0 + 3e-3])
 
 
+def test_the_shipped_policy_never_reaches_its_own_bounds_in_10_closed_loop_episodes():
+    """The bounds must be wide enough that no real state trips them: the shipped model's own states,
+    10 episodes of HalfCheetah-v5 (seeds 100-109, as in the model card), stay inside."""
+    import gymnasium as gym
+
+    from tests.conftest import ROOT
+
+    runtime = PolicyRuntime(ROOT / "models" / "halfcheetah-medium-dmgdp.onnx", seed=100)
+    assert runtime.obs_low is not None, "the shipped model has no observation bounds"
+    env = gym.make("HalfCheetah-v5")
+    low, high = runtime.obs_low.astype(np.float64), runtime.obs_high.astype(np.float64)
+    closest = np.inf  # the smallest distance to a bound, as a fraction of the bounds' width
+    for episode in range(10):
+        obs, _ = env.reset(seed=100 + episode)
+        runtime.reset()
+        for _ in range(1000):
+            assert runtime.in_bounds(obs[None].astype(np.float32))[0], f"episode {episode}: {obs} left the bounds"
+            closest = min(closest, float(np.min(np.minimum(obs - low, high - obs) / (high - low))))
+            obs, _, terminated, truncated, _ = env.step(runtime.act(obs).action)
+            if terminated or truncated:
+                break
+    assert closest > 0.05, f"a state came within {closest:.3f} of the bounds' width"
+
+
 # ---------------------------------------------------------------------------------------------- the node
 rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
