@@ -143,5 +143,9 @@ def test_a_killed_policy_node_fails_the_run_clearly_and_leaves_no_orphans(cheeta
     assert not summary["ok"]
     assert any("policy_node died" in p for p in summary["problems"]), summary["problems"]
     assert any("no valid action" in p for p in summary["problems"]), summary["problems"]
+    # the partial episode is listed, not averaged into the return
+    assert len(summary["failed_episodes"]) == 1 and "no valid action" in summary["failed_episodes"][0]["reason"]
+    assert len(summary["returns"]) == len(summary["lengths"]) >= 1
+    assert all(length == 1000 for length in summary["lengths"]), summary["lengths"]
     assert not _pids_with(str(log_dir)), "the bridge outlived the closed-loop command"
     assert not _pids_with(f"model_path:={cheetah_model}")

@@ -278,3 +278,15 @@ def test_package_xml_passes_catkin_pkg_validation(package):
     assert pkg.name == package and pkg.get_build_type() == "ament_python"
     assert (ROOT / package / "resource" / package).exists()
     assert f"$base/lib/{package}" in (ROOT / package / "setup.cfg").read_text()
+
+
+def test_the_example_params_file_lists_every_parameter_with_its_declared_type():
+    import yaml
+
+    from dmgdp_ros.policy_node import PARAMETERS, _typed
+
+    values = yaml.safe_load((ROOT / "dmgdp_ros" / "config" / "policy_node.yaml").read_text())
+    values = values["policy_node"]["ros__parameters"]
+    assert set(values) == set(PARAMETERS)
+    for name, value in values.items():
+        _typed(name, value, PARAMETERS[name][1])  # raises on a value of the wrong type

@@ -35,9 +35,13 @@ class ClosedLoopResult:
     problems: list[str]
 
     def summary(self) -> dict:
-        returns = [e["return"] for e in self.episodes]
-        scores = [e["normalized_score"] for e in self.episodes if e["normalized_score"] is not None]
-        return {"returns": returns, "lengths": [e["length"] for e in self.episodes],
+        """Means over the completed episodes only; a failed (partial) episode is listed, not averaged in."""
+        completed = [e for e in self.episodes if not e["failed"]]
+        returns = [e["return"] for e in completed]
+        scores = [e["normalized_score"] for e in completed if e["normalized_score"] is not None]
+        return {"returns": returns, "lengths": [e["length"] for e in completed],
+                "failed_episodes": [{k: e[k] for k in ("episode", "return", "length", "reason")}
+                                    for e in self.episodes if e["failed"]],
                 "return_mean": float(np.mean(returns)) if returns else None,
                 "return_std": float(np.std(returns)) if returns else None,
                 "normalized_score_mean": float(np.mean(scores)) if scores else None,
