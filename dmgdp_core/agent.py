@@ -7,6 +7,7 @@ in `losses.py`. Variants (`config.ALGORITHMS`) switch terms on and off in this s
 from __future__ import annotations
 
 import copy
+import random
 
 import torch
 from torch import nn
@@ -150,8 +151,14 @@ class Agent(nn.Module):
                     d_real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)
                 weight = losses.confidence_weight(d_fake, d_real, b.mask, cfg.d_min, cfg.confidence_min,
                                                   cfg.confidence_max, cfg.confidence)  # Eq. 14
-        q_pi = self.critic.q1_value(b.obs, fake) if spec.use_q else None  # Q_1 only, as in Diffusion-QL
-        loss, terms = losses.actor_loss(q_pi, q_data, score, weight, bc, cfg.lam, cfg.score_weight, b.mask,
+        q_pi, q_scale = None, q_data
+        if spec.use_q and cfg.q_term == "diffusion_ql":
+            # official Diffusion-QL: one critic at random, normalised by the other's |Q(s, pi(s))|
+            q1_pi, q2_pi = self.critic(b.obs, fake)
+            q_pi, q_scale = (q1_pi, q2_pi.detach()) if random.random() > 0.5 else (q2_pi, q1_pi.detach())
+        elif spec.use_q:  # Eq. 17: Q_1(s, pi(s)) with alpha = 1 / E|Q_1(s, a)| over the data's pairs
+            q_pi = self.critic.q1_value(b.obs, fake)
+        loss, terms = losses.actor_loss(q_pi, q_scale, score, weight, bc, cfg.lam, cfg.score_weight, b.mask,
                                         use_q=spec.use_q)
         terms["bc_unweighted"] = bc.mean()
         return loss, terms, weight

@@ -37,6 +37,7 @@ ALGORITHMS: dict[str, AlgoSpec] = {
 
 PRECISIONS = ("fp32", "bf16")
 CONFIDENCE_FORMS = ("sample", "batch")
+Q_TERMS = ("paper", "diffusion_ql")
 
 
 @dataclass
@@ -80,7 +81,10 @@ class TrainConfig:
     ema_decay: float = 0.995  # target (EMA) actor
     ema_start: int = 1000  # before this step the target actor copies the actor
     ema_every: int = 5
-    policy_delay: int = 2  # d: actor updated every d steps (Alg. 1)
+    policy_delay: int = 2  # d: actor updated every d steps (Alg. 1); official Diffusion-QL uses 1
+    # The Q term of Eq. 17: "paper", -Q_1(s, pi(s)) / E|Q_1(s, a)| (alpha over the data's pairs, as
+    # TD3+BC); "diffusion_ql", the official code's -Q_i(s, pi(s)) / E|Q_j(s, pi(s))|, i random, j the other
+    q_term: str = "paper"
     max_q_backup: bool = False  # antmaze: target from the max over `backup_samples` actions
     backup_samples: int = 10
     reward_scale: float = 1.0  # r <- (r + reward_shift) * reward_scale (antmaze: shift -0.5, scale 4)
@@ -131,6 +135,8 @@ class TrainConfig:
         if not 0.0 < self.d_min < 1.0 or not 0.0 <= self.confidence_min <= self.confidence_max:
             raise ValueError(f"need 0 < d_min < 1 and 0 <= confidence_min <= confidence_max, got {self.d_min=}, "
                              f"{self.confidence_min=}, {self.confidence_max=}")
+        if self.q_term not in Q_TERMS:
+            raise ValueError(f"unknown q_term {self.q_term!r}; choose one of {Q_TERMS}")
         if self.confidence not in CONFIDENCE_FORMS:
             raise ValueError(f"unknown confidence {self.confidence!r}; choose one of {CONFIDENCE_FORMS}")
         self.disc_hidden = tuple(int(w) for w in self.disc_hidden)

@@ -34,7 +34,15 @@ def _plain_sample(policy, state: torch.Tensor, noise: torch.Tensor) -> torch.Ten
     for k, i in enumerate(range(s.n_timesteps, 0, -1), start=1):
         steps = torch.full((state.shape[0],), i, dtype=torch.long)
         eps = _plain_eps(policy.denoiser, a, steps, state)
-        a = s.reverse_x_coef[i - 1] * a - s.reverse_eps_coef[i - 1] * eps + s.reverse_sigma[i - 1] * noise[:, k]
+        if s.sampler == "literal":  # Eq. 10
+            a = s.reverse_x_coef[i - 1] * a - s.reverse_eps_coef[i - 1] * eps + s.reverse_sigma[i - 1] * noise[:, k]
+            continue
+        # DDPM posterior from the clipped a^0 prediction, written from its textbook form
+        abar, beta = s.alphas_cumprod[i - 1], s.betas[i - 1]
+        abar_prev = s.alphas_cumprod[i - 2] if i > 1 else torch.tensor(1.0)
+        a0 = ((a - (1 - abar).sqrt() * eps) / abar.sqrt()).clamp(-1.0, 1.0)
+        mean = (abar_prev.sqrt() * beta * a0 + (1 - beta).sqrt() * (1 - abar_prev) * a) / (1 - abar)
+        a = mean + (beta * (1 - abar_prev) / (1 - abar)).sqrt() * noise[:, k]
     return a.clamp(-1.0, 1.0)
 
 

@@ -165,3 +165,20 @@ def test_heldout_rows_never_reach_a_training_batch():
     held = set(buf.heldout_batch().obs[:, 0].int().tolist())
     seen = set(buf.sample(20_000, torch.Generator().manual_seed(0)).obs[:, 0].int().tolist())
     assert len(held) == 50 and not held & seen and len(seen) == 450
+
+
+def test_the_diffusion_ql_q_term_is_one_critic_over_the_others_magnitude(buffer):
+    batch = buffer.sample(64, torch.Generator().manual_seed(0))
+    agent = Agent(small_config("dql", q_term="diffusion_ql"), 5, 2)
+    fake = agent.actor.sample(batch.obs)
+    with torch.no_grad():
+        q1, q2 = agent.critic(batch.obs, fake)
+        by_hand = {-(q1.mean() / q2.abs().mean()).item(), -(q2.mean() / q1.abs().mean()).item()}
+    seen = set()
+    for _ in range(20):
+        _, terms, _ = agent.actor_objective(batch, fake, None, torch.zeros(64))
+        seen.add(min(by_hand, key=lambda v: abs(v - terms["q_loss"].item())))
+        assert min(abs(v - terms["q_loss"].item()) for v in by_hand) < 1e-5
+    assert seen == by_hand  # both critics get their turn
+    _, paper, _ = Agent(small_config("dql"), 5, 2).actor_objective(batch, fake, None, torch.full((64,), 2.0))
+    assert paper["q_loss"].requires_grad  # -Q_1(s, pi(s)) / E|2|

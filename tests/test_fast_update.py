@@ -21,10 +21,12 @@ STEPS = 12
 
 
 @pytest.mark.filterwarnings("ignore:Seems like:UserWarning")
-@pytest.mark.parametrize("algo", ["dmgdp", "dql", "dmgdp-noconf"])
-def test_fast_update_matches_the_plain_reference(algo):
+@pytest.mark.parametrize("algo, sampler", [("dmgdp", "posterior"), ("dql", "posterior"), ("dmgdp-noconf", "posterior"),
+                                           ("dmgdp", "literal")])
+def test_fast_update_matches_the_plain_reference(algo, sampler):
     torch.manual_seed(0)
-    config = TrainConfig(algo=algo, steps=100, hidden_dim=64, disc_hidden=(64, 48), ema_start=4, ema_every=2)
+    config = TrainConfig(algo=algo, steps=100, hidden_dim=64, disc_hidden=(64, 48), ema_start=4, ema_every=2,
+                         sampler=sampler)
     transitions = synthetic_transitions(17, 6, size=2000, episode_len=100)
     buffer = ReplayBuffer(transitions, Normalizer.fit(transitions.observations))
     fast = Agent(config, 17, 6)
