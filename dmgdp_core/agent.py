@@ -159,7 +159,7 @@ class Agent(nn.Module):
         elif spec.use_q:  # Eq. 17: Q_1(s, pi(s)) with alpha = 1 / E|Q_1(s, a)| over the data's pairs
             q_pi = self.critic.q1_value(b.obs, fake)
         loss, terms = losses.actor_loss(q_pi, q_scale, score, weight, bc, cfg.lam, cfg.score_weight, b.mask,
-                                        use_q=spec.use_q)
+                                        use_q=spec.use_q, eta=cfg.eta)
         terms["bc_unweighted"] = bc.mean()
         return loss, terms, weight
 

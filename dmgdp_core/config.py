@@ -91,7 +91,8 @@ class TrainConfig:
     reward_shift: float = 0.0
 
     # --- DMGDP terms ---
-    lam: float = 1.0  # lambda (Diffusion-QL's eta): weight of the BC / diffusion loss in Eq. 17
+    lam: float = 1.0  # lambda: weight of the BC / diffusion loss in Eq. 17
+    eta: float = 1.0  # Diffusion-QL's eta: weight of the Q term (its per-task presets set this, not lam)
     gp_weight: float = 10.0  # mu, WGAN-GP gradient penalty (Eq. 18)
     score_weight: float = 1.0  # weight of S_D in Eq. 17 (1 in the paper)
     # c in S_D = -log(c - D) (Eq. 15; the paper gives no value). dS_D/dD = 1 / (c - D) is at most
@@ -165,26 +166,27 @@ class TrainConfig:
         return cls.from_dict(values)
 
 
-# Per-task hyperparameters of the base method (Diffusion-QL); lambda plays the role of its eta.
+# Per-task hyperparameters of the base method (Diffusion-QL): its eta weighs the Q term
+# (actor_loss = bc_loss + eta * q_loss), so the presets set eta, and lambda keeps the paper's role.
 TASK_PRESETS: dict[tuple[str, str], dict[str, Any]] = {
-    ("halfcheetah", "medium"): dict(lam=1.0, grad_clip=9.0),
-    ("halfcheetah", "medium-replay"): dict(lam=1.0, grad_clip=2.0),
-    ("halfcheetah", "medium-expert"): dict(lam=1.0, grad_clip=7.0),
-    ("hopper", "medium"): dict(lam=1.0, grad_clip=9.0),
-    ("hopper", "medium-replay"): dict(lam=1.0, grad_clip=4.0),
-    ("hopper", "medium-expert"): dict(lam=1.0, grad_clip=5.0),
-    ("walker2d", "medium"): dict(lam=1.0, grad_clip=1.0),
-    ("walker2d", "medium-replay"): dict(lam=1.0, grad_clip=4.0),
-    ("walker2d", "medium-expert"): dict(lam=1.0, grad_clip=5.0),
+    ("halfcheetah", "medium"): dict(eta=1.0, grad_clip=9.0),
+    ("halfcheetah", "medium-replay"): dict(eta=1.0, grad_clip=2.0),
+    ("halfcheetah", "medium-expert"): dict(eta=1.0, grad_clip=7.0),
+    ("hopper", "medium"): dict(eta=1.0, grad_clip=9.0),
+    ("hopper", "medium-replay"): dict(eta=1.0, grad_clip=4.0),
+    ("hopper", "medium-expert"): dict(eta=1.0, grad_clip=5.0),
+    ("walker2d", "medium"): dict(eta=1.0, grad_clip=1.0),
+    ("walker2d", "medium-replay"): dict(eta=1.0, grad_clip=4.0),
+    ("walker2d", "medium-expert"): dict(eta=1.0, grad_clip=5.0),
 }
 _ANTMAZE = dict(reward_scale=4.0, reward_shift=-0.5, lr_decay=False)
 TASK_PRESETS.update({
-    ("antmaze", "umaze"): dict(_ANTMAZE, lam=0.5, grad_clip=2.0, max_q_backup=False),
-    ("antmaze", "umaze-diverse"): dict(_ANTMAZE, lam=2.0, grad_clip=3.0, max_q_backup=True),
-    ("antmaze", "medium-play"): dict(_ANTMAZE, lam=2.0, grad_clip=2.0, max_q_backup=True, actor_lr=1e-3, critic_lr=1e-3),
-    ("antmaze", "medium-diverse"): dict(_ANTMAZE, lam=3.0, grad_clip=1.0, max_q_backup=True),
-    ("antmaze", "large-play"): dict(_ANTMAZE, lam=4.5, grad_clip=10.0, max_q_backup=True),
-    ("antmaze", "large-diverse"): dict(_ANTMAZE, lam=3.5, grad_clip=7.0, max_q_backup=True),
+    ("antmaze", "umaze"): dict(_ANTMAZE, eta=0.5, grad_clip=2.0, max_q_backup=False),
+    ("antmaze", "umaze-diverse"): dict(_ANTMAZE, eta=2.0, grad_clip=3.0, max_q_backup=True),
+    ("antmaze", "medium-play"): dict(_ANTMAZE, eta=2.0, grad_clip=2.0, max_q_backup=True, actor_lr=1e-3, critic_lr=1e-3),
+    ("antmaze", "medium-diverse"): dict(_ANTMAZE, eta=3.0, grad_clip=1.0, max_q_backup=True),
+    ("antmaze", "large-play"): dict(_ANTMAZE, eta=4.5, grad_clip=10.0, max_q_backup=True),
+    ("antmaze", "large-diverse"): dict(_ANTMAZE, eta=3.5, grad_clip=7.0, max_q_backup=True),
 })
 
 _ENVS = ("halfcheetah", "hopper", "walker2d", "antmaze")

@@ -68,16 +68,17 @@ def confidence_weight(d_fake: torch.Tensor, d_real: torch.Tensor, mask: torch.Te
     return torch.where(mask > 0, ratio, torch.ones_like(ratio)).detach()
 
 
-def actor_loss(q_pi: torch.Tensor, q_data: torch.Tensor, score: torch.Tensor | None, weight: torch.Tensor,
+def actor_loss(q_pi: torch.Tensor, q_scale: torch.Tensor, score: torch.Tensor | None, weight: torch.Tensor,
                bc: torch.Tensor, lam: float, score_weight: float, mask: torch.Tensor,
-               use_q: bool = True) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Eq. 17, to minimise: -alpha Q(s, pi(s)) - S_D(s, pi(s)) + lambda * w(s, a) * L_d(s, a),
-    alpha = 1 / E|Q(s, a)| over the batch (detached, as in TD3+BC)."""
+               use_q: bool = True, eta: float = 1.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Eq. 17, to minimise: -eta alpha Q(s, pi(s)) - S_D(s, pi(s)) + lambda * w(s, a) * L_d(s, a),
+    alpha = 1 / E|q_scale| over the batch (detached, as in TD3+BC). eta is Diffusion-QL's weight of
+    the Q term (1 in the paper's Eq. 17); `terms["q_loss"]` is the term as it enters the loss."""
     terms: dict[str, torch.Tensor] = {"bc_loss": (weight * bc).mean()}
     loss = lam * terms["bc_loss"]
     if use_q:
-        alpha = 1.0 / q_data.abs().mean().clamp_min(1e-6).detach()
-        terms["q_loss"] = -alpha * q_pi.mean()
+        alpha = 1.0 / q_scale.abs().mean().clamp_min(1e-6).detach()
+        terms["q_loss"] = -eta * alpha * q_pi.mean()
         loss = loss + terms["q_loss"]
     if score is not None:
         terms["score"] = masked_mean(score, mask)

@@ -96,6 +96,7 @@ def test_task_presets_and_overrides():
     assert task_preset("d4rlgen/halfcheetah/medium-replay-v0")["grad_clip"] == 2.0
     cfg = TrainConfig.for_task("antmaze-large-play-v2", "dmgdp", **parse_overrides(["lam=6", "policy_delay=1"]))
     assert (cfg.lam, cfg.grad_clip, cfg.max_q_backup, cfg.reward_scale, cfg.policy_delay) == (6.0, 10.0, True, 4.0, 1)
+    assert cfg.eta == 4.5  # Diffusion-QL's eta weighs the Q term, as in its actor_loss = bc + eta * q
     with pytest.raises(ValueError, match="unknown algo"):
         TrainConfig(algo="sac")
     with pytest.raises(ValueError, match="score_c"):

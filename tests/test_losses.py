@@ -101,6 +101,9 @@ def test_actor_loss_combines_the_eq17_terms():
     assert loss.item() == pytest.approx(-1.5 - 2.0 + 2.0 * 1.25)
     loss.backward()
     torch.testing.assert_close(q_pi.grad, torch.tensor([-0.25, -0.25]))  # alpha is not differentiated
+    loss, terms = losses.actor_loss(q_pi, q_data, score, weight, bc, lam=2.0, score_weight=1.0, mask=mask, eta=3.0)
+    assert terms["q_loss"].item() == pytest.approx(-3.0 * 0.5 * 3.0)  # eta scales the Q term only
+    assert loss.item() == pytest.approx(-4.5 - 2.0 + 2.0 * 1.25)
 
 
 def test_discriminator_output_stays_in_the_open_unit_interval():
