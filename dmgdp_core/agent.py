@@ -16,6 +16,7 @@ from . import losses
 from .config import TrainConfig
 from .data import Batch
 from .networks import StackedDiscriminator, TwinCritic
+from .ood import auroc
 from .policies import make_policy
 
 
@@ -23,13 +24,6 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """target <- tau * source + (1 - tau) * target."""
     with torch.no_grad():
         torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
-
-
-def auroc(positive: torch.Tensor, negative: torch.Tensor) -> float:
-    """P(positive > negative) over all pairs, ties half (the Mann-Whitney form of the AUROC)."""
-    greater = (positive[:, None] > negative[None, :]).float().mean()
-    ties = (positive[:, None] == negative[None, :]).float().mean()
-    return float(greater + 0.5 * ties)
 
 
 def _adam(params, lr: float) -> torch.optim.Adam:
@@ -211,7 +205,7 @@ class Agent(nn.Module):
         real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)[b.mask > 0]
         fake, fake_next = self.actor.sample(torch.cat([b.obs, b.next_obs])).chunk(2)
         fake = self.discriminator(b.obs, fake, b.next_obs, fake_next)[b.mask > 0]
-        return {"disc/auroc_heldout": auroc(real, fake)}
+        return {"disc/auroc_heldout": auroc(real.float().cpu().numpy(), fake.float().cpu().numpy())}
 
     def _update_targets(self) -> None:
         """Soft critic targets every step; the EMA actor every `ema_every` steps, a copy before `ema_start`."""

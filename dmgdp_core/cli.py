@@ -109,6 +109,13 @@ def _bench_inference(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_ood(args: argparse.Namespace) -> int:
+    from .ood import bench_ood, print_bench_ood
+
+    print_bench_ood(bench_ood(args.model, args.episodes, args.seed, args.env))
+    return 0
+
+
 def _bench_ros(args: argparse.Namespace) -> int:
     from dmgdp_ros.bench import bench_ros, print_bench_ros
 
@@ -296,6 +303,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the checkpoint the model was exported from (its sha256 must match the model's metadata)")
     p.add_argument("--iters", type=int, default=2000)
     p.set_defaults(func=_bench_inference)
+    p = bsub.add_parser("ood", help="the model's OOD score as a detector over closed-loop steps: AUROC against "
+                        "noise, random-action states and shuffled pairs; false alarms of its threshold")
+    p.add_argument("--model", required=True)
+    p.add_argument("--episodes", type=int, default=3, help="closed-loop episodes (and random-action ones)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--env", help="override the environment id stored in the model")
+    p.set_defaults(func=_bench_ood)
     p = bsub.add_parser("ros", help="policy node round trip over DDS vs an rclpy echo node; timer jitter")
     p.add_argument("--model", required=True)
     p.add_argument("--requests", type=int, default=2000)

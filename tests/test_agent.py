@@ -150,15 +150,6 @@ def test_actor_term_grad_norms_scale_with_their_weights(buffer):
     assert norms[2.0]["grad/actor_q_term"] == pytest.approx(norms[1.0]["grad/actor_q_term"], rel=1e-4)
 
 
-def test_auroc_by_hand():
-    from dmgdp_core.agent import auroc
-
-    assert auroc(torch.tensor([0.9, 0.8]), torch.tensor([0.1, 0.2])) == 1.0
-    assert auroc(torch.tensor([0.1]), torch.tensor([0.9])) == 0.0
-    # pairs: (0.5 > 0.4) yes, (0.5 = 0.5) half, (0.3 > 0.4) no, (0.3 > 0.5) no -> 1.5 / 4
-    assert auroc(torch.tensor([0.5, 0.3]), torch.tensor([0.4, 0.5])) == pytest.approx(0.375)
-
-
 def test_heldout_rows_never_reach_a_training_batch():
     t = synthetic_transitions(5, 2, size=500, episode_len=50)
     t.observations[:, 0] = np.arange(500)  # row ids, to see which rows a batch holds

@@ -1,0 +1,25 @@
+"""`dmgdp bench ood`: the OOD score as a detector, on a real model in its real environment."""
+
+import json
+
+import numpy as np
+import pytest
+
+from dmgdp_core.ood import auroc
+from tests.conftest import run_cli
+
+
+def test_auroc_by_hand():
+    assert auroc(np.array([0.9, 0.8]), np.array([0.1, 0.2])) == 1.0
+    assert auroc(np.array([0.1]), np.array([0.9])) == 0.0
+    # (0.5 vs 0.4) win, (0.5 vs 0.5) tie, (0.3 vs 0.4) loss, (0.3 vs 0.5) loss: 1.5 of 4
+    assert auroc(np.array([0.5, 0.3]), np.array([0.4, 0.5])) == pytest.approx(0.375)
+
+
+def test_bench_ood_prints_the_detector_figures_json_last(hopper_model, datasets_root):
+    proc = run_cli("bench", "ood", "--model", str(hopper_model), "--episodes", "2", env_root=datasets_root)
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key in ("auroc_noise", "auroc_random_policy", "auroc_shuffled", "false_alarm_rate"):
+        assert 0.0 <= r[key] <= 1.0, (key, r)
+    assert r["in_distribution_steps"] > 0 and set(r["detected"]) == {"noise", "random_policy", "shuffled"}
+    assert "AUROC against noise" in proc.stdout
