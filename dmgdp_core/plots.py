@@ -29,7 +29,7 @@ def plot_learning_curves(run_dir: str | Path) -> Path | None:
     if not metrics:
         return None
     panels = [k for k in ("losses/critic_loss", "losses/bc_loss", "losses/q_loss", "losses/disc_loss",
-                          "disc/confidence", "q/q_data") if k in metrics]
+                          "disc/gap", "disc/auroc_heldout", "disc/confidence", "q/q_data") if k in metrics]
     eval_key = next((k for k in ("eval/normalized_score", "eval/return_mean") if k in evals), None)
     n = len(panels) + (1 if eval_key else 0)
     fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.0), squeeze=False)

@@ -10,7 +10,7 @@ import time
 import pytest
 import yaml
 
-from dmgdp_core.sweep import SweepConfig
+from dmgdp_core.sweep import SweepConfig, trial_name
 from tests.conftest import DMGDP, ROOT, run_cli
 
 TINY = {"name": "tiny", "datasets": ["test/hopper/random-v0"], "algos": ["dmgdp", "dql"], "seeds": [0], "steps": 40,
@@ -23,8 +23,18 @@ def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
     assert len(SweepConfig.load("ablations-cpu-small").trials()) == 9
     assert len(SweepConfig.load("table1-paper").trials()) == 15 * 2 * 5
     assert len(SweepConfig.load("precision-cpu-small").trials()) == 8
+    assert len(SweepConfig.load("tuning-cpu-small").trials()) == 2 * 8
+    variants = {"dmgdp-gp1": {"algo": "dmgdp", "gp_weight": 1.0}, "dql": {"algo": "dql"}}
+    config = SweepConfig(**{**TINY, "algos": [], "variants": variants, "grid": {"lam": [1.0, 2.0]}})
+    config.validate()
+    points = config.trials()
+    assert [trial_name(p) for p in points[:2]] == ["test-hopper-random-v0__dmgdp-gp1__seed0__lam=1.0",
+                                                   "test-hopper-random-v0__dmgdp-gp1__seed0__lam=2.0"]
+    assert points[0]["algo"] == "dmgdp" and points[0]["variant"] == {"gp_weight": 1.0}
     for bad, message in (({**TINY, "algos": ["sac"]}, "unknown algo"), ({**TINY, "grid": {"lr": [1]}}, "not a TrainConfig"),
-                         ({**TINY, "epochs": 3}, "unknown keys")):
+                         ({**TINY, "epochs": 3}, "unknown keys"), ({**TINY, "variants": variants}, "not both"),
+                         ({**TINY, "algos": [], "variants": {"x": {"gp_weight": 1.0}}}, "needs an algo"),
+                         ({**TINY, "algos": [], "variants": {"x": {"algo": "dql", "gp": 1.0}}}, "not a TrainConfig")):
         path = tmp_path / "bad.yaml"
         path.write_text(yaml.safe_dump(bad))
         with pytest.raises(ValueError, match=message):
@@ -85,3 +95,4 @@ def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_ro
     assert len(sessions) == 1 and sessions[0]["resume"] and sessions[0]["trials"] == 2 and sessions[0]["wall_s"] > 0
     assert "## How this was made" in table and f"dmgdp sweep {config} --out {out} --resume" in table
     assert all(os.path.getsize(p) > 0 for p in report["plots"])
+    assert any("diagnostics_test_hopper_random-v0.png" in p for p in report["plots"]), report["plots"]
