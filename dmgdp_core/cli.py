@@ -27,7 +27,8 @@ def _eval(args: argparse.Namespace) -> int:
     from .evaluate import evaluate_checkpoint, evaluate_model
 
     if args.checkpoint.endswith(".onnx"):
-        result = evaluate_model(args.checkpoint, args.episodes, args.seed, args.env, args.max_episode_steps).summary()
+        result = evaluate_model(args.checkpoint, args.episodes, args.seed, args.env, args.max_episode_steps,
+                                args.expect_sha256).summary()
     else:
         result = evaluate_checkpoint(args.checkpoint, args.episodes, args.candidates, args.seed, args.env,
                                      args.max_episode_steps, args.sampler).summary()
@@ -127,7 +128,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
     from sim_bridge.closed_loop import print_summary, run_closed_loop
 
     result = run_closed_loop(args.model, args.env, args.episodes, args.mode, args.seed, args.max_episode_steps,
-                             args.action_timeout, args.log_dir, args.rate_hz, args.record)
+                             args.action_timeout, args.log_dir, args.rate_hz, args.record, args.expect_sha256)
     summary = result.summary()
     print_summary(summary)
     if args.json:
@@ -217,6 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", help="override the environment id stored in the checkpoint")
     p.add_argument("--sampler", choices=("literal", "posterior"),
                    help="swap the reverse step of a checkpoint's diffusion actor (same weights)")
+    p.add_argument("--expect-sha256", help=".onnx models: refuse the file unless it has this sha256")
     p.add_argument("--sample-fit", action="store_true",
                    help="checkpoints: also how far K = 1 samples fall from the data's actions")
     p.set_defaults(func=_eval)
@@ -267,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=float, default=0.0, help="realtime: steps/s (default: the env's control rate)")
     p.add_argument("--record", help="render episode 0 offscreen into this .mp4 or .gif")
     p.add_argument("--json", action="store_true", help="last line: the summary as one JSON object")
+    p.add_argument("--expect-sha256", help="refuse the model unless the file has this sha256 (the node's model_sha256)")
     p.set_defaults(func=_closed_loop)
 
     p = sub.add_parser("sweep", help="a grid of training runs on Ray Tune (local, or a cluster with --address)")

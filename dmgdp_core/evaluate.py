@@ -80,12 +80,12 @@ class OnnxPolicy:
 
 
 def evaluate_model(path: str, episodes: int = 10, seed: int = 100, env_id: str | None = None,
-                   max_episode_steps: int | None = None) -> EvalResult:
+                   max_episode_steps: int | None = None, expect_sha256: str | None = None) -> EvalResult:
     """Episodes seed, seed + 1, ... with the runtime's noise seeded by `seed`: what `dmgdp closed-loop
     --seed` does over topics, so both give the same returns."""
     from export.runtime import PolicyRuntime
 
-    runtime = PolicyRuntime(path, seed=seed)
+    runtime = PolicyRuntime(path, seed=seed, expect_sha256=expect_sha256)
     env_id = env_id or runtime.env_id
     if not env_id:
         raise ValueError(f"model {path} names no environment; pass --env")

@@ -84,6 +84,14 @@ def test_sha256_is_checked_when_expected(models):
     assert runtime.provenance["model_sha256"] == runtime.sha256
 
 
+def test_the_cli_refuses_a_model_with_another_sha256(models):
+    from tests.conftest import run_cli
+
+    for command in (("eval", models["k1"], "--episodes", "1"), ("closed-loop", "--model", models["k1"])):
+        proc = run_cli(*command, "--expect-sha256", "00" * 32, check=False)
+        assert proc.returncode == 2 and "expected " + "00" * 32 in proc.stderr, proc.stderr
+
+
 @pytest.mark.parametrize("scale", [10.0, 1e3, 1e30])
 def test_extreme_observations_are_refused_clipped_or_scored_zero(models, scale):
     obs = np.full(OBS_DIM, scale)

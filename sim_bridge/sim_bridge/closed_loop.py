@@ -58,10 +58,10 @@ def _domain_id() -> str:
 def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, mode: str = "lockstep",
                     seed: int = 0, max_episode_steps: int | None = None, action_timeout_s: float = 5.0,
                     log_dir: str | Path | None = None, rate_hz: float = 0.0, record: str | Path | None = None,
-                    echo=print) -> ClosedLoopResult:
+                    expect_sha256: str | None = None, echo=print) -> ClosedLoopResult:
     from export.runtime import PolicyRuntime
 
-    runtime = PolicyRuntime(model)  # refuses a bad model here, before any process starts
+    runtime = PolicyRuntime(model, expect_sha256=expect_sha256)  # refuses a bad model before any process starts
     env_id = env_id or runtime.env_id
     if not env_id:
         raise ValueError(f"model {model} names no environment; pass --env")
@@ -77,6 +77,8 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                 "-p", f"seed:={seed}", "-p", "qos_depth:=1",
                 # lockstep pauses between episodes must not look like a dead robot
                 "-p", f"observation_timeout_s:={max(2.0 * action_timeout_s, 1.0)}"]
+    if expect_sha256:  # the node checks the file itself too: it is what a robot would run
+        node_cmd += ["-p", f"model_sha256:={expect_sha256}"]
     bridge_cmd = [str(BIN / "sim_bridge"), "--ros-args", "-p", f"env_id:={env_id}", "-p", f"mode:={mode}",
                   "-p", f"episodes:={episodes}", "-p", f"seed:={seed}",
                   "-p", f"max_episode_steps:={max_episode_steps or runtime.max_episode_steps or 0}",
