@@ -19,7 +19,7 @@ setup: $(STAMP)
 # mode puts their folders on sys.path, so `import dmgdp_ros` finds dmgdp_ros/dmgdp_ros.
 $(STAMP): pyproject.toml dmgdp_ros/setup.py sim_bridge/setup.py
 	test -x $(PYTHON) || python3 -m venv $(VENV)
-	$(PYTHON) -m pip install --quiet --disable-pip-version-check -e ".[train,ros,dev]"
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check -e ".[train,ros,sim,dev]"
 	$(PYTHON) -m pip install --quiet --disable-pip-version-check --config-settings editable_mode=compat \
 		-e ./dmgdp_ros -e ./sim_bridge
 	touch $(STAMP)

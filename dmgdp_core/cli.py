@@ -24,12 +24,14 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate_checkpoint, evaluate_model
+    from .rollout import evaluate_model
 
     if args.checkpoint.endswith(".onnx"):
         result = evaluate_model(args.checkpoint, args.episodes, args.seed, args.env, args.max_episode_steps,
                                 args.expect_sha256).summary()
     else:
+        from .evaluate import evaluate_checkpoint  # torch: the [train] extra
+
         result = evaluate_checkpoint(args.checkpoint, args.episodes, args.candidates, args.seed, args.env,
                                      args.max_episode_steps, args.sampler).summary()
         if args.sample_fit:
@@ -99,13 +101,14 @@ def _bench_train_step(args: argparse.Namespace) -> int:
 
 
 def _bench_inference(args: argparse.Namespace) -> int:
-    from export.onnx_export import bench_inference
+    from .bench_inference import bench_inference
 
     r = bench_inference(args.model, args.checkpoint, args.iters)
     print(f"K = {r['candidates']}, batch 1, one thread")
     print(f"onnxruntime: p50 {r['onnx_p50_us']:.1f} us, p99 {r['onnx_p99_us']:.1f} us per action")
-    print(f"torch eager: p50 {r['torch_p50_us']:.1f} us, p99 {r['torch_p99_us']:.1f} us per action")
-    print(f"speedup {r['speedup']:.1f}x")
+    if "torch_p50_us" in r:
+        print(f"torch eager: p50 {r['torch_p50_us']:.1f} us, p99 {r['torch_p99_us']:.1f} us per action")
+        print(f"speedup {r['speedup']:.1f}x")
     print(json.dumps(r))
     return 0
 
@@ -302,8 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_bench_train_step)
     p = bsub.add_parser("inference", help="per-action latency of an exported model vs torch eager")
     p.add_argument("--model", required=True)
-    p.add_argument("--checkpoint", required=True,
-                   help="the checkpoint the model was exported from (its sha256 must match the model's metadata)")
+    p.add_argument("--checkpoint", help="also time torch eager on the checkpoint the model was exported from "
+                   "(its sha256 must match the model's metadata; needs the [train] extra)")
     p.add_argument("--iters", type=int, default=2000)
     p.set_defaults(func=_bench_inference)
     p = bsub.add_parser("ood", help="the model's OOD score as a detector over closed-loop steps: AUROC against "
@@ -329,16 +332,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Which extra provides a module a command needs (a robot install has [ros,sim] and no torch).
+EXTRAS = {"torch": "train", "ray": "train", "tensorboard": "train", "onnx": "train", "tqdm": "train",
+          "matplotlib": "train", "yaml": "train", "gymnasium": "sim", "minari": "sim", "mujoco": "sim",
+          "imageio": "sim", "rclpy": "ros"}
+
+
 def main(argv: list[str] | None = None) -> int:
-    from export.onnx_export import ExportError
-
-    from .checkpoint import CheckpointError
-    from .data import DatasetError
-
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (DatasetError, CheckpointError, ExportError, FileExistsError, ValueError) as exc:
+    except ModuleNotFoundError as exc:
+        # A robot install has no torch: serving commands never import it, training ones say what they need.
+        extra = EXTRAS.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(f"dmgdp {args.command}: needs the [{extra}] extra ({exc.name} is not installed): "
+              f"pip install 'dmgdp[{extra}]'", file=sys.stderr)
+        return 2
+    except (ValueError, FileExistsError) as exc:  # every dmgdp error (dataset, checkpoint, model, export) is a ValueError
         print(f"dmgdp {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -74,7 +74,7 @@ def collect(env_id: str, dataset_id: str, steps: int, model: str | None = None, 
     """`dmgdp collect`: random actions, or an exported model through the torch-free runtime."""
     import minari
 
-    from .evaluate import OnnxPolicy
+    from .rollout import OnnxPolicy
 
     policy, name = None, "random actions"
     if model is not None:

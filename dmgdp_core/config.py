@@ -1,4 +1,4 @@
-"""Typed training configuration, per-task presets and the algorithm variants.
+"""Typed training configuration, per-task presets and the algorithm variants (torch-free).
 
 The resolved `TrainConfig` is serialised into every checkpoint (and later every exported
 model), so a file always says how it was made.
@@ -10,8 +10,6 @@ import dataclasses
 import re
 from dataclasses import dataclass
 from typing import Any
-
-from .schedule import SAMPLERS
 
 
 @dataclass(frozen=True)
@@ -36,6 +34,7 @@ ALGORITHMS: dict[str, AlgoSpec] = {
 
 
 PRECISIONS = ("fp32", "bf16")
+SAMPLERS = ("literal", "posterior")  # the reverse step of schedule.VPSchedule
 CONFIDENCE_FORMS = ("sample", "batch")
 Q_TERMS = ("paper", "diffusion_ql")
 

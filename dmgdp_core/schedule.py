@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .config import SAMPLERS
+
 
 def vp_betas(n_timesteps: int, beta_min: float = 0.1, beta_max: float = 10.0) -> torch.Tensor:
     """beta_i for i = 1..N: alpha_i = exp(-b_min/N - 0.5 (b_max - b_min)(2i - 1)/N^2)."""
@@ -12,9 +14,6 @@ def vp_betas(n_timesteps: int, beta_min: float = 0.1, beta_max: float = 10.0) ->
     n = float(n_timesteps)
     alphas = torch.exp(-beta_min / n - 0.5 * (beta_max - beta_min) * (2 * i - 1) / n**2)
     return 1.0 - alphas
-
-
-SAMPLERS = ("literal", "posterior")
 
 
 class VPSchedule(nn.Module):

@@ -17,7 +17,8 @@ from .agent import Agent
 from .checkpoint import CheckpointError, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .config import TrainConfig
 from .data import DatasetInfo, Normalizer, ReplayBuffer, Transitions, load_dataset
-from .evaluate import TorchPolicy, run_episodes
+from .evaluate import TorchPolicy
+from .rollout import run_episodes
 from .scores import reference_scores
 
 CHECKPOINT_NAME = "checkpoint.pt"

@@ -133,8 +133,7 @@ class PolicyRuntime:
     def _trial_inference(self) -> None:
         """One inference on a fixed observation before serving: the outputs must have the declared shapes,
         be finite, and the action must lie within the bounds."""
-        obs = np.zeros((1, self.obs_dim), np.float32) if self.obs_low is None else \
-            ((self.obs_low + self.obs_high) / 2)[None].astype(np.float32)
+        obs = self.reference_observation()[None]
         mid = ((self.action_low + self.action_high) / 2)[None].astype(np.float32)
         noise = np.random.default_rng(0).standard_normal((1, self.candidates, self.n_timesteps + 1, self.act_dim),
                                                           dtype=np.float32)
@@ -151,6 +150,13 @@ class PolicyRuntime:
         tol = 1e-4 * np.maximum(1.0, np.abs(self.action_high - self.action_low))
         if (action < self.action_low - tol).any() or (action > self.action_high + tol).any():
             raise ModelError(f"model {self.path}: trial action {action[0].tolist()} lies outside the action bounds")
+
+    def reference_observation(self) -> np.ndarray:
+        """A fixed observation the model knows: the middle of its bounds (of the training data's range),
+        zeros for a model without bounds. For trial inferences and benchmarks."""
+        if self.obs_low is None:
+            return np.zeros(self.obs_dim, np.float32)
+        return ((self.obs_low + self.obs_high) / 2).astype(np.float32)
 
     def _check_expected(self, obs_dim, act_dim, action_low, action_high) -> None:
         for name, want, have in (("obs_dim", obs_dim, self.obs_dim), ("act_dim", act_dim, self.act_dim)):

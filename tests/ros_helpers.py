@@ -25,7 +25,9 @@ def torch_blocker(folder: Path) -> Path:
     serves with it on its path proves it never imports torch."""
     package = folder / "torch"
     package.mkdir(parents=True, exist_ok=True)
-    (package / "__init__.py").write_text('raise ImportError("torch must not be imported by this process")\n')
+    # ModuleNotFoundError named "torch", as on a machine without it
+    (package / "__init__.py").write_text(
+        'raise ModuleNotFoundError("torch must not be imported by this process", name="torch")\n')
     return folder
 
 

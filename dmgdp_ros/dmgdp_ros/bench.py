@@ -104,7 +104,7 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
                ROS_DOMAIN_ID=os.environ.get("DMGDP_BENCH_DOMAIN_ID", str(100 + os.getpid() % 100)))
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     bin_dir = Path(sys.executable).parent
-    observation = np.zeros(PolicyRuntime(model).obs_dim)
+    observation = PolicyRuntime(model).reference_observation().astype(np.float64)  # inside the model's bounds
     node_cmd = [str(bin_dir / "policy_node"), "--ros-args", "-p", f"model_path:={model}"]
     rclpy.init()
     driver = _Driver()

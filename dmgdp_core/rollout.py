@@ -1,0 +1,77 @@
+"""Roll-outs in Gymnasium and the D4RL-normalised score, for any policy: torch-free, so that a robot
+install (no torch) evaluates exported models, and `evaluate` adds the torch policies on top."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .scores import normalized_score
+
+
+@dataclass
+class EvalResult:
+    returns: list[float]
+    lengths: list[int]
+    normalized: list[float] | None
+    seconds: float = 0.0  # wall time of the rollouts
+
+    def summary(self) -> dict:
+        out = {"return_mean": float(np.mean(self.returns)), "return_std": float(np.std(self.returns)),
+               "returns": self.returns, "lengths": self.lengths,
+               "steps_per_s": sum(self.lengths) / self.seconds if self.seconds > 0 else None}
+        if self.normalized is not None:
+            out["normalized_score_mean"] = float(np.mean(self.normalized))
+            out["normalized_score_std"] = float(np.std(self.normalized))
+        return out
+
+
+def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
+                 ref: tuple[float, float] | None = None, max_episode_steps: int | None = None) -> EvalResult:
+    """Roll out `episodes` episodes, seeds seed, seed + 1, ..., in a fresh Gymnasium env."""
+    import gymnasium as gym
+
+    env = gym.make(env_id, max_episode_steps=max_episode_steps)
+    returns, lengths = [], []
+    start = time.perf_counter()
+    try:
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            total, steps, done = 0.0, 0, False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(policy(obs))
+                total += float(reward)
+                steps += 1
+                done = terminated or truncated
+            returns.append(total)
+            lengths.append(steps)
+    finally:
+        env.close()
+    normalized = [normalized_score(r, ref) for r in returns] if ref else None
+    return EvalResult(returns, lengths, normalized, time.perf_counter() - start)
+
+
+class OnnxPolicy:
+    """An exported model through the torch-free runtime: the very computation the ROS node serves."""
+
+    def __init__(self, runtime):
+        self.runtime = runtime
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.runtime.act(obs).action.astype(np.float64)
+
+
+def evaluate_model(path: str, episodes: int = 10, seed: int = 100, env_id: str | None = None,
+                   max_episode_steps: int | None = None, expect_sha256: str | None = None) -> EvalResult:
+    """Episodes seed, seed + 1, ... with the runtime's noise seeded by `seed`: what `dmgdp closed-loop
+    --seed` does over topics, so both give the same returns."""
+    from export.runtime import PolicyRuntime
+
+    runtime = PolicyRuntime(path, seed=seed, expect_sha256=expect_sha256)
+    env_id = env_id or runtime.env_id
+    if not env_id:
+        raise ValueError(f"model {path} names no environment; pass --env")
+    return run_episodes(OnnxPolicy(runtime), env_id, episodes, seed, runtime.ref_scores,
+                        max_episode_steps or runtime.max_episode_steps)

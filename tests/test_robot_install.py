@@ -1,0 +1,57 @@
+"""A robot install has no torch: every serving command runs for real with torch unimportable, through
+the installed `dmgdp` script, and the training commands say in one line which extra they need."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.ros_helpers import ros_environment, torch_blocker
+
+DMGDP_SCRIPT = str(Path(sys.executable).parent / "dmgdp")
+
+
+@pytest.fixture
+def no_torch(tmp_path, datasets_root):
+    blocker = torch_blocker(tmp_path / "no_torch")
+    env = ros_environment({"PYTHONPATH": str(blocker), "MINARI_DATASETS_PATH": str(datasets_root)})
+    env["DMGDP_ROS_DOMAIN_ID"] = str(170 + int(env["ROS_DOMAIN_ID"]) % 20)
+
+    def run(*args, timeout=300, serving=True):
+        proc = subprocess.run([DMGDP_SCRIPT, *args], capture_output=True, text=True, env=env, cwd=tmp_path,
+                              timeout=timeout)
+        if serving:
+            assert "torch must not be imported" not in proc.stderr, f"dmgdp {args[0]} imported torch:\n{proc.stderr}"
+        return proc
+
+    return run
+
+
+def _json_last(proc) -> dict:
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_serving_commands_run_without_torch(no_torch, hopper_model, tmp_path):
+    model = str(hopper_model)
+    assert _json_last(no_torch("eval", model, "--episodes", "2"))["return_mean"] is not None
+    assert _json_last(no_torch("closed-loop", "--model", model, "--episodes", "2", "--json"))["ok"]
+    assert _json_last(no_torch("bench", "inference", "--model", model, "--iters", "50"))["onnx_p50_us"] > 0
+    assert _json_last(no_torch("bench", "ros", "--model", model, "--requests", "50", "--timer-cycles", "100"))
+    bench = _json_last(no_torch("bench", "closed-loop", "--model", model, "--episodes", "1", "--realtime-episodes", "1"))
+    assert bench["lockstep_returns_equal"]
+    proc = no_torch("collect", "--env", "Hopper-v5", "--dataset-id", "robot/hopper/policy-v0", "--steps", "60",
+                    "--model", model, "--max-episode-steps", "30", "--root", str(tmp_path / "data"))
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "data" / "robot" / "hopper" / "policy-v0").is_dir()
+
+
+@pytest.mark.parametrize("command", [("train", "--dataset", "x", "--out", "y"), ("export", "c.pt", "--out", "m.onnx")])
+def test_training_commands_name_the_extra_they_need(no_torch, command):
+    proc = no_torch(*command, serving=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "needs the [train] extra (torch is not installed): pip install 'dmgdp[train]'" in proc.stderr, proc.stderr
