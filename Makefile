@@ -11,7 +11,7 @@ export OMP_NUM_THREADS ?= 1
 
 MODEL ?= models/halfcheetah-medium-dmgdp.onnx
 
-.PHONY: setup demo toy test bench clean
+.PHONY: setup demo toy test test-fast bench clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,10 @@ toy: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/pytest tests
+
+# The inner loop: no DDS, no Ray, nothing slow (markers in tests/conftest.py).
+test-fast: $(STAMP)
+	$(VENV)/bin/pytest tests -m "not ros and not ray and not slow" -q
 
 bench: $(STAMP)
 	$(VENV)/bin/dmgdp bench train-step --algo dmgdp --obs-dim 17 --act-dim 6 --batch 256

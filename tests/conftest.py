@@ -56,3 +56,25 @@ def hopper_model(datasets_root, tmp_path_factory) -> Path:
     run_cli("export", str(root / "run" / "checkpoint.pt"), "--out", str(root / "hopper.onnx"), "--candidates", "2",
             env_root=datasets_root)
     return root / "hopper.onnx"
+
+
+# Markers for the inner loop (`make test-fast` runs what is none of them, in well under a minute):
+#   ros   real DDS between processes (nodes, closed loop); ray   a local Ray cluster;
+#   slow  trains or rolls out for many seconds (CLI runs, shipped-model closed loops).
+ROS_FIXTURES = {"ros", "node_env", "start", "no_torch"}
+SLOW_FIXTURES = {"trained", "small_run", "hopper_model", "cheetah_model"}
+RAY_MODULES = {"test_sweep"}
+SLOW_TESTS = {"test_the_shipped_policy_never_reaches_its_own_bounds_in_10_closed_loop_episodes",
+              "test_the_cli_refuses_a_model_with_another_sha256"}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        fixtures = set(getattr(item, "fixturenames", ()))
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        if fixtures & ROS_FIXTURES:
+            item.add_marker(pytest.mark.ros)
+        if module in RAY_MODULES:
+            item.add_marker(pytest.mark.ray)
+        if fixtures & SLOW_FIXTURES or module == "test_cli" or item.originalname in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
