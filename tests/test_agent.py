@@ -106,10 +106,19 @@ def test_task_presets_and_overrides():
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
 
 
-def test_max_q_backup_runs(buffer):
-    agent = Agent(small_config("dmgdp", max_q_backup=True, backup_samples=4), 5, 2)
-    m = agent.update(buffer.sample(64, torch.Generator().manual_seed(0)))
-    assert np.isfinite(m["losses/critic_loss"].item())
+def test_max_q_backup_targets_the_max_over_sampled_next_actions(buffer):
+    agent = Agent(small_config("dql", max_q_backup=True, backup_samples=4), 5, 2)
+    b = buffer.sample(64, torch.Generator().manual_seed(0))
+    with torch.no_grad():  # the target by hand: max over 4 EMA-actor samples per s', per critic, then the min
+        torch.manual_seed(5)
+        rpt = b.next_obs.repeat_interleave(4, dim=0)
+        q1, q2 = agent.critic_target(rpt, agent.actor_target.sample(rpt))
+        target = b.reward + 0.99 * b.not_done * torch.minimum(q1.view(-1, 4).amax(1), q2.view(-1, 4).amax(1))
+        c1, c2 = agent.critic(b.obs, b.act)
+        want = (c1 - target).pow(2).mean() + (c2 - target).pow(2).mean()
+    torch.manual_seed(5)
+    metrics, _ = agent._update_critic(b)
+    assert metrics["losses/critic_loss"].item() == pytest.approx(want.item(), rel=1e-5)
 
 
 def test_disc_steps_steps_the_discriminator_that_many_times(buffer):

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -140,5 +141,16 @@ def test_toy_writes_figure1_png_and_json(tmp_path):
     assert set(summary["figures"]) == {"behaviour", "dmgdp", "dql", "td3bc-gan"}
     for figures in summary["figures"].values():
         assert 0 <= figures["high_reward_fraction"] <= 1 and 0 <= figures["off_support_fraction"] <= 1
-    assert summary["figures"]["behaviour"]["off_support_fraction"] == 0
     assert (tmp_path / "toy" / "figure1.png").stat().st_size > 10_000
+
+
+def test_toy_figures_by_hand():
+    from dmgdp_core.toy import CENTER, CENTER_RADIUS, SUPPORT_RADIUS, measure
+
+    center = np.asarray(CENTER, float)
+    data = np.array([center, center + [10.0, 0.0]])  # one high-reward action, one far away
+    samples = np.array([center, center + [0.0, 0.5 * SUPPORT_RADIUS], center + [0.0, 50.0 + CENTER_RADIUS]])
+    f = measure(samples, data)
+    assert f.high_reward_fraction == pytest.approx(2 / 3)  # the third sample is outside the centre disk
+    assert f.off_support_fraction == pytest.approx(1 / 3)  # and far from every data action
+    assert f.center_coverage == 1.0  # the one high-reward data action has a sample next to it

@@ -72,9 +72,15 @@ def test_realtime_mode_paces_steps_and_counts_missed_actions(hopper_model, tmp_p
                                 log_dir=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert summary["ok"] and summary["mode"] == "realtime" and summary["rejected"] == 0
-    assert 0 <= summary["missed"] <= sum(summary["lengths"])
-    # Hopper's control rate is 125 Hz: a paced loop cannot run faster than that (1.5x for rounding)
+    # Hopper's control rate is 125 Hz: a paced loop cannot run faster than that (1.5x for rounding),
+    # and an 8 ms period leaves the node (a round trip near 1 ms) time to answer most steps
     assert summary["steps_per_s"] < 1.5 * 125
+    assert summary["missed"] < 0.5 * sum(summary["lengths"])
+    # at 4 kHz a period (0.25 ms) is shorter than a DDS round trip: most steps find no fresh action
+    proc, fast = closed_loop(hopper_model, "--episodes", "2", "--mode", "realtime", "--seed", "1",
+                             "--rate-hz", "4000", log_dir=tmp_path / "fast")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert fast["missed"] > 0.5 * sum(fast["lengths"]), fast
 
 
 class FakePolicy:

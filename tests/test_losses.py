@@ -1,9 +1,12 @@
 """Each loss term against its equation, on hand-made tensors."""
 
+import math
+
 import pytest
 import torch
 
 from dmgdp_core import losses
+from dmgdp_core.config import TrainConfig
 from dmgdp_core.networks import StackedDiscriminator
 
 
@@ -60,12 +63,14 @@ def test_gradient_penalty_interpolates_between_real_and_fake():
     assert 0.45 < points.mean().item() < 0.55  # uniform, not normal as in the public code
 
 
-def test_policy_score_is_finite_and_grows_with_d():  # Eq. 15
-    d = torch.tensor([0.0, 0.5, 0.999999])
-    score = losses.policy_score(d, 1.01)
+def test_policy_score_is_finite_and_grows_with_d():  # Eq. 15, with the default c
+    c = TrainConfig().score_c
+    d = torch.tensor([0.0, 0.5, 1.0])
+    score = losses.policy_score(d, c)
     assert torch.isfinite(score).all()
     assert score[0] < score[1] < score[2]
-    assert score[1].item() == pytest.approx(-torch.log(torch.tensor(0.51)).item())
+    torch.testing.assert_close(score, -torch.log(c - d))
+    assert score[2].item() == pytest.approx(-math.log(c - 1.0))  # finite at D = 1 because c > 1
 
 
 def test_confidence_weight_is_the_per_sample_ratio_floored_capped_and_detached():  # Eq. 14
