@@ -16,7 +16,7 @@ from . import losses
 from .config import TrainConfig
 from .data import Batch
 from .networks import StackedDiscriminator, TwinCritic
-from .ood import auroc
+from .scores import auroc
 from .policies import make_policy
 
 

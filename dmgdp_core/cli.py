@@ -1,4 +1,8 @@
-"""`dmgdp`: train, eval, export, toy, bench."""
+"""`dmgdp`: train, evaluate, export and serve DMGDP policies (`dmgdp COMMAND --help` for each).
+
+Serving commands (eval MODEL.onnx, closed-loop, collect --model, bench inference|ros|closed-loop|ood)
+run without torch; training commands (train, eval CHECKPOINT, export, toy, sweep, report,
+upgrade-checkpoint, stamp-bounds, bench train-step) need the [train] extra."""
 
 from __future__ import annotations
 

@@ -41,7 +41,7 @@ Q_TERMS = ("paper", "diffusion_ql")
 
 @dataclass
 class TrainConfig:
-    """Everything that defines a training run. Defaults follow Diffusion-QL (REFERENCE.md s. 2)."""
+    """Everything that defines a training run. Defaults follow official Diffusion-QL (README, "dql against official Diffusion-QL")."""
 
     # --- run ---
     dataset: str = "d4rlgen/halfcheetah/medium-v0"  # Minari id (MINARI_DATASETS_PATH) or a dataset folder
@@ -97,7 +97,7 @@ class TrainConfig:
     # c in S_D = -log(c - D) (Eq. 15; the paper gives no value). dS_D/dD = 1 / (c - D) is at most
     # 1 / (c - 1): with c = 1.01 that is 100, the score's gradient swamped alpha * Q, the actor fooled
     # D (D(fake) > D(real) throughout) and halfcheetah-medium collapsed to a score of -0.5 at 25k steps
-    # (runs/failed in the model card). c = 2 bounds it by 1, the scale of the normalised Q term.
+    # (the model card). c = 2 bounds it by 1, the scale of the normalised Q term.
     score_c: float = 2.0
     disc_steps: int = 1  # D updates per iteration on the iteration's batch (WGAN-GP uses 5)
     d_min: float = 1e-3  # D(s, a) floor in the confidence ratio's denominator
@@ -158,7 +158,7 @@ class TrainConfig:
 
     @classmethod
     def for_task(cls, dataset: str, algo: str = "dmgdp", **overrides: Any) -> "TrainConfig":
-        """Defaults, then the task's preset (REFERENCE.md s. 2 table), then explicit overrides."""
+        """Defaults, then the task's preset (TASK_PRESETS, Diffusion-QL's per-task table), then explicit overrides."""
         values: dict[str, Any] = {"dataset": dataset, "algo": algo}
         values.update(task_preset(dataset))
         values.update(overrides)

@@ -1,4 +1,6 @@
-"""Network bodies: the denoiser, the twin critic, the discriminator, and the two ablation actors' parts."""
+"""Network bodies: the Mish activation (a native kernel with a torch fallback), the MLP the critics
+and ablation actors share, the denoiser with its time embedding, the twin critic, the stacked
+discriminator."""
 
 from __future__ import annotations
 

@@ -18,19 +18,7 @@ import json
 
 import numpy as np
 
-
-def auroc(positive: np.ndarray, negative: np.ndarray) -> float:
-    """P(positive > negative), ties half, from ranks (Mann-Whitney U)."""
-    scores = np.concatenate([positive, negative])
-    order = scores.argsort(kind="mergesort")
-    ranks = np.empty(len(scores))
-    sorted_scores = scores[order]
-    # average ranks over ties
-    _, first, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
-    for start, count in zip(first, counts):
-        ranks[order[start:start + count]] = start + (count + 1) / 2.0
-    u = ranks[:len(positive)].sum() - len(positive) * (len(positive) + 1) / 2.0
-    return float(u / (len(positive) * len(negative)))
+from .scores import auroc
 
 
 def _roll_out(env, runtime, policy_actions: bool, seed: int, rng: np.random.Generator):

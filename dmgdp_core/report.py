@@ -188,7 +188,7 @@ def _plot_lambda(out: Path, runs: list[dict]) -> Path:
     return path
 
 
-# The diagnostics of issue 13, one panel each: (metrics.csv columns, panel title).
+# The discriminator and actor diagnostics, one panel each: (metrics.csv columns, panel title).
 DIAGNOSTIC_PANELS = (
     (("disc/d_real", "disc/d_fake"), "D(real) solid, D(fake) dashed"),
     (("disc/auroc_heldout",), "D's AUROC, held-out pairs"),

@@ -1,8 +1,11 @@
-"""D4RL-normalised scores. Torch-free: the simulation bridge imports this too."""
+"""Scores: the D4RL-normalised return, and the AUROC of a detector. Torch-free: the simulation
+bridge imports this too."""
 
 from __future__ import annotations
 
-# D4RL random / expert returns (REFERENCE.md s. 3), used when a dataset's metadata has none.
+import numpy as np
+
+# D4RL's published random / expert returns, used when a dataset's metadata has none.
 D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
     "halfcheetah": (-280.178953, 12135.0),
     "hopper": (-20.272305, 3234.3),
@@ -30,3 +33,17 @@ def normalized_score(episode_return: float, ref: tuple[float, float] | None) -> 
         return None
     low, high = ref
     return 100.0 * (episode_return - low) / (high - low)
+
+
+def auroc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """P(positive > negative), ties half, from ranks (Mann-Whitney U)."""
+    scores = np.concatenate([positive, negative])
+    order = scores.argsort(kind="mergesort")
+    ranks = np.empty(len(scores))
+    sorted_scores = scores[order]
+    # average ranks over ties
+    _, first, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
+    for start, count in zip(first, counts):
+        ranks[order[start:start + count]] = start + (count + 1) / 2.0
+    u = ranks[:len(positive)].sum() - len(positive) * (len(positive) + 1) / 2.0
+    return float(u / (len(positive) * len(negative)))

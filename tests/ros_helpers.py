@@ -12,7 +12,7 @@ from pathlib import Path
 from dmgdp_ros.processes import stop_process
 
 BIN = Path(sys.executable).parent
-# Every test session gets a DDS domain of its own, on loopback only (REFERENCE.md section 4).
+# Every test session gets a DDS domain of its own, on loopback only: no DDS traffic leaves this machine.
 ROS_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(10 + os.getpid() % 90)}
 
 

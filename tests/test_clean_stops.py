@@ -1,4 +1,4 @@
-"""Clean stops (issue 20): the policy node exits 0 without a traceback when SIGINT or SIGTERM arrives
+"""Clean stops: the policy node exits 0 without a traceback when SIGINT or SIGTERM arrives
 while observations stream at 200 Hz, and `dmgdp closed-loop` never leaves its nodes behind."""
 
 from __future__ import annotations

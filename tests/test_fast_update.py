@@ -1,4 +1,4 @@
-"""The optimised gradient step computes the same thing as the plain one (issue 6: guard the math).
+"""The optimised gradient step computes the same thing as the plain one (a guard on the maths of the speed-ups).
 
 Tolerance: losses and parameters agree to 1e-4 (absolute and relative) after 12 steps. The two
 paths differ only by float32 rounding (the split first layer, the exp-form Mish, the chain over

@@ -1,4 +1,4 @@
-"""Hostile models and inputs (issue 20): a model is checked against itself before it serves, extreme
+"""Hostile models and inputs: a model is checked against itself before it serves, extreme
 observations never reach an actuator at full scale, and every node parameter is validated."""
 
 from __future__ import annotations

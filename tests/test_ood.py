@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from dmgdp_core.ood import auroc
+from dmgdp_core.scores import auroc
 from tests.conftest import run_cli
 
 

@@ -104,7 +104,7 @@ def test_diffusion_loss_is_per_sample_and_falls_for_a_fitting_denoiser():
 
 def test_posterior_sampler_sigmas_are_ddpm_posterior_ones():
     s = VPSchedule(5, sampler="posterior")
-    # sigma_i = sqrt(beta_i (1 - abar_{i-1}) / (1 - abar_i)), by hand at i = 2..5 (issue 13's figures)
+    # sigma_i = sqrt(beta_i (1 - abar_{i-1}) / (1 - abar_i)), by hand at i = 2..5
     assert s.posterior_sigma[0] == 0
     torch.testing.assert_close(s.posterior_sigma[1:], torch.tensor([0.40, 0.65, 0.81, 0.90]), atol=6e-3, rtol=0)
     torch.testing.assert_close(s.reverse_sigma[1:], torch.tensor([0.68, 0.80, 0.87, 0.91]), atol=6e-3, rtol=0)

@@ -1,4 +1,4 @@
-# bf16 autocast against float32 (issue 6): the same short runs in both precisions, two seeds, so the
+# bf16 autocast against float32: the same short runs in both precisions, two seeds, so the
 # learning curves show whether bfloat16 matmuls change what is learnt. About 30 minutes on 2 cores.
 name: precision-cpu-small
 datasets: [d4rlgen/hopper/medium-v0]
