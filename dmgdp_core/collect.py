@@ -8,7 +8,7 @@ from typing import Callable
 
 import numpy as np
 
-from .scores import reference_scores
+from .scores import normalized_score, reference_scores
 
 
 @contextmanager
@@ -98,5 +98,5 @@ def collect(env_id: str, dataset_id: str, steps: int, model: str | None = None, 
                "transitions": int(dataset.total_steps), "return_mean": float(np.mean(returns)),
                "ref_scores": list(ref) if ref else None}
     if ref:
-        summary["normalized_score_mean"] = 100.0 * (summary["return_mean"] - ref[0]) / (ref[1] - ref[0])
+        summary["normalized_score_mean"] = normalized_score(summary["return_mean"], ref)
     return summary

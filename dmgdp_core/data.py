@@ -18,6 +18,8 @@ from typing import Iterable, NamedTuple
 import numpy as np
 import torch
 
+from export.runtime import action_scale
+
 
 class DatasetError(ValueError):
     """A dataset that is missing, empty or malformed; the message says what was expected."""
@@ -92,7 +94,7 @@ def transitions_from_episodes(episodes: Iterable[Episode], action_low: np.ndarra
                               action_high: np.ndarray) -> Transitions:
     """Flatten episodes into transitions, with a_{t+1} of the same episode as the neighbour action."""
     parts: dict[str, list[np.ndarray]] = {k: [] for k in Transitions.__dataclass_fields__}
-    center, half = (action_high + action_low) / 2.0, (action_high - action_low) / 2.0
+    center, half = action_scale(action_low, action_high)
     for n, ep in enumerate(episodes):
         _check_episode(n, ep)
         acts = ((np.asarray(ep.actions, np.float64) - center) / half).astype(np.float32)

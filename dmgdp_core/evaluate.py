@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from export.runtime import action_scale
+
 from .data import Normalizer
 from .rollout import EvalResult, run_episodes
 from .scores import reference_scores
@@ -18,8 +20,7 @@ class TorchPolicy:
     def __init__(self, agent, normalizer: Normalizer, action_low, action_high, candidates: int = 50,
                  device: str = "cpu"):
         self.agent, self.normalizer, self.candidates, self.device = agent, normalizer, candidates, device
-        low, high = np.asarray(action_low, np.float64), np.asarray(action_high, np.float64)
-        self.center, self.half = (high + low) / 2, (high - low) / 2
+        self.center, self.half = action_scale(action_low, action_high)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(self.normalizer.normalize(np.asarray(obs)[None]), device=self.device)

@@ -17,12 +17,20 @@ def _read_csv(path: Path) -> dict[str, list[float]]:
     return cols
 
 
-def plot_learning_curves(run_dir: str | Path) -> Path | None:
-    """learning_curves.png: the losses of metrics.csv and the evaluation score of eval.csv."""
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend (training machines and CI have no display);
+    matplotlib is imported on first use, not with this module."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_learning_curves(run_dir: str | Path) -> Path | None:
+    """learning_curves.png: the losses of metrics.csv and the evaluation score of eval.csv."""
+    plt = pyplot()
 
     run_dir = Path(run_dir)
     metrics, evals = _read_csv(run_dir / "metrics.csv"), _read_csv(run_dir / "eval.csv")

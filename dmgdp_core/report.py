@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .plots import pyplot
+
 
 def _read_eval(run: Path) -> list[tuple[int, float]]:
     path = run / "eval.csv"
@@ -134,10 +136,7 @@ def _duration(seconds: float) -> str:
 
 
 def _plot_curves(out: Path, runs: list[dict], swept: set[str]) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     paths = []
     for dataset in sorted({r["dataset"] for r in runs}):
@@ -164,7 +163,7 @@ def _plot_curves(out: Path, runs: list[dict], swept: set[str]) -> list[Path]:
 
 
 def _plot_lambda(out: Path, runs: list[dict]) -> Path:
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for (dataset, algo) in sorted({(r["dataset"], r["algo"]) for r in runs}):
@@ -211,7 +210,7 @@ def _read_metrics(run_dir: Path) -> dict[str, list[float]]:
 def _plot_diagnostics(out: Path, sweep_dir: Path, runs: list[dict], swept: set[str]) -> list[Path]:
     """diagnostics_<dataset>.png: the discriminator and actor-gradient diagnostics, one line per run
     (a colour per column), where the runs logged them."""
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     paths = []
     styles = ("-", "--", ":")

@@ -19,6 +19,7 @@ import torch
 
 from .config import TrainConfig
 from .data import DatasetInfo, Episode, transitions_from_episodes
+from .plots import pyplot
 from .train import Trainer
 
 TRIANGLE = np.array([[0.0, 0.9], [-0.85, -0.6], [0.85, -0.6]])
@@ -139,10 +140,7 @@ def run_toy(out_dir: str | Path, steps: int = 3000, seed: int = 0, samples: int 
 
 def plot_figure1(path: Path, data_actions: np.ndarray, rewards: np.ndarray, sampled: dict[str, np.ndarray],
                  results: dict[str, dict]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     panels = [("Ground truth (behaviour data)", data_actions, rewards)] + [
         (TOY_TITLES.get(k, k), v, reward(v)) for k, v in sampled.items()]

@@ -27,6 +27,7 @@ from dmgdp_core.data import Normalizer
 from dmgdp_core.scores import reference_scores
 
 from . import contract as C
+from .runtime import action_scale
 
 OPSET = 18
 
@@ -114,8 +115,7 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
     g = GraphBuilder()
     obs_dim, act_dim, n = agent.obs_dim, agent.act_dim, actor.n_timesteps
     k = candidates
-    low, high = np.asarray(action_low, np.float64), np.asarray(action_high, np.float64)
-    center, half = (high + low) / 2, (high - low) / 2
+    center, half = action_scale(action_low, action_high)
 
     # normalisation in
     obs_n = g.op("Mul", g.op("Sub", C.OBSERVATION, g.const(normalizer.obs_mean)), g.const(1.0 / normalizer.obs_std))
@@ -194,8 +194,7 @@ def torch_reference(agent, normalizer: Normalizer, action_low, action_high, obs,
     (float32 as trained, or float64 for `--verify`)."""
     dtype = next(agent.parameters()).dtype
     as_t = lambda x: torch.as_tensor(np.asarray(x), dtype=dtype)  # noqa: E731
-    low, high = np.asarray(action_low), np.asarray(action_high)
-    center, half = as_t((high + low) / 2), as_t((high - low) / 2)
+    center, half = (as_t(x) for x in action_scale(action_low, action_high))
     mean, std = as_t(normalizer.obs_mean), as_t(normalizer.obs_std)
     obs_n = (as_t(obs) - mean) / std
     b, k, n1, a_dim = noise.shape

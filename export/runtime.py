@@ -38,6 +38,13 @@ class OutOfBoundsObservation(ObservationError):
 OUT_OF_BOUNDS = ("reject", "clip", "allow")
 
 
+def action_scale(action_low, action_high) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, half-range) of the action box, float64: policies act in [-1, 1]^A and the environment
+    gets centre + half * a (the one definition of that map, for the data, the torch policy and the graph)."""
+    low, high = np.asarray(action_low, np.float64), np.asarray(action_high, np.float64)
+    return (high + low) / 2.0, (high - low) / 2.0
+
+
 @dataclass
 class PolicyOutput:
     action: np.ndarray  # [act_dim] (or [B, act_dim] for batched input), environment units
