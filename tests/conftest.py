@@ -1,18 +1,17 @@
-"""Shared fixtures: small real Minari datasets recorded in a temporary folder, and a CLI runner."""
+"""Shared fixtures: small real Minari datasets recorded in a temporary folder, small exported models,
+the ROS 2 fixtures (a test-side rclpy context, a started node and its probe), and the test markers."""
 
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
+import signal
 from pathlib import Path
 
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATASETS = ROOT.parent / "shared" / "datasets"
-DMGDP = [sys.executable, "-m", "dmgdp_core.cli"]
+from tests.helpers import SMALL, run_cli, train_tiny
+from tests.ros_helpers import ROS_ENV, NodeProcess, Probe, params, ros_environment, torch_blocker
 
 torch.set_num_threads(1)
 
@@ -34,17 +33,6 @@ def minari_env(datasets_root, monkeypatch) -> Path:
     return datasets_root
 
 
-def run_cli(*args: str, env_root: Path | None = None, check: bool = True, timeout: float = 600):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    if env_root is not None:
-        env["MINARI_DATASETS_PATH"] = str(env_root)
-    proc = subprocess.run([*DMGDP, *args], capture_output=True, text=True, env=env, cwd=ROOT, timeout=timeout)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"dmgdp {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
-    return proc
-
-
-SMALL = ["--set", "hidden_dim=32", "--set", "disc_hidden=32,32", "--set", "batch_size=64"]
 
 
 @pytest.fixture(scope="session")
@@ -78,3 +66,57 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.ray)
         if fixtures & SLOW_FIXTURES or module == "test_cli" or item.originalname in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
+
+
+# ---------------------------------------------------------------------------- real DDS (marker `ros`)
+@pytest.fixture(scope="module")
+def node_models(tmp_path_factory):
+    root = tmp_path_factory.mktemp("node_models")
+    from export.onnx_export import export_checkpoint
+
+    paths = {}
+    for name, algo, obs_dim, k in (("k4", "dmgdp", 7, 4), ("k1", "dmgdp", 7, 1), ("dql", "dql", 7, 1),
+                                   ("obs5", "dmgdp", 5, 1)):
+        paths[name] = root / f"{name}.onnx"
+        export_checkpoint(train_tiny(root / name, algo=algo, obs_dim=obs_dim), paths[name], candidates=k)
+    (root / "corrupt.onnx").write_bytes(paths["k1"].read_bytes()[:500])
+    paths["corrupt"] = root / "corrupt.onnx"
+    return paths
+
+
+@pytest.fixture(scope="module")
+def ros(tmp_path_factory):
+    os.environ.update(ROS_ENV)
+    import rclpy
+
+    rclpy.init()
+    yield
+    rclpy.shutdown()
+
+
+@pytest.fixture
+def node_env(tmp_path):
+    blocker = torch_blocker(tmp_path / "no_torch")
+    return ros_environment({"PYTHONPATH": str(blocker)})
+
+
+@pytest.fixture
+def start(ros, node_env, tmp_path):
+    """start(**parameters) -> (NodeProcess, Probe), both torn down after the test (the node by SIGINT, exit 0)."""
+    started = []
+
+    def _start(joint_state=False, **parameters):
+        parameters.setdefault("qos_depth", 10)
+        # the watchdog only where a test asks for it: on a loaded machine a pause could fire it
+        parameters.setdefault("observation_timeout_s", 60.0)
+        node = NodeProcess("policy_node", params(**parameters), tmp_path / f"node{len(started)}.log", env=node_env)
+        probe = Probe(joint_state)
+        started.append((node, probe))
+        probe.connect(node)
+        return node, probe
+
+    yield _start
+    for node, probe in started:
+        probe.close()
+        code = node.stop(signal.SIGINT)
+        assert code == 0, f"policy_node exited {code} on SIGINT:\n{node.log()}"

@@ -1,4 +1,5 @@
-"""Real DDS for the tests: nodes as subprocesses, a test-side rclpy probe, loopback-only discovery."""
+"""Real DDS for the tests: nodes as subprocesses, the test-side rclpy probe of the policy node,
+loopback-only discovery."""
 
 from __future__ import annotations
 
@@ -7,7 +8,17 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
 from dmgdp_ros.processes import stop_process
 
@@ -67,11 +78,71 @@ def params(**values) -> list[str]:
 
 
 def spin_until(node, condition, timeout: float) -> bool:
-    import rclpy
-
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if condition():
             return True
         rclpy.spin_once(node, timeout_sec=0.02)
     return condition()
+
+
+class Probe:
+    """The robot side of the node: publishes observations, collects actions and diagnostics."""
+
+    def __init__(self, joint_state: bool = False):
+        self.node = rclpy.create_node(f"probe_{uuid.uuid4().hex[:8]}")
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.obs_pub = self.node.create_publisher(JointState if joint_state else Float64MultiArray, "observation", qos)
+        self.actions: list[np.ndarray] = []
+        self.node.create_subscription(Float64MultiArray, "action", lambda m: self.actions.append(np.array(m.data)), qos)
+        self.statuses: list[DiagnosticStatus] = []
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: self.statuses.extend(m.status), 10)
+
+    def connect(self, node: NodeProcess, timeout: float = 30.0) -> None:
+        ok = spin_until(self.node, lambda: self.obs_pub.get_subscription_count() > 0
+                        and self.node.count_publishers("action") > 0, timeout)
+        assert ok, f"the policy node did not appear on DDS within {timeout} s:\n{node.log()}"
+
+    def send(self, msg) -> None:
+        if not isinstance(msg, JointState):
+            msg = Float64MultiArray(data=[float(v) for v in msg])
+        self.obs_pub.publish(msg)
+
+    def request(self, msg, timeout: float = 10.0) -> np.ndarray:
+        before = len(self.actions)
+        self.send(msg)
+        assert spin_until(self.node, lambda: len(self.actions) > before, timeout), "no action came back"
+        assert len(self.actions) == before + 1
+        return self.actions[-1]
+
+    def idle(self, seconds: float) -> None:
+        spin_until(self.node, lambda: False, seconds)
+
+    def status_where(self, condition, timeout: float = 10.0) -> dict:
+        """The values of the first diagnostics status (from now on) that satisfies `condition`."""
+        self.statuses.clear()
+        found = {}
+
+        def check():
+            for status in self.statuses:
+                values = {kv.key: kv.value for kv in status.values}
+                values["level"], values["message"] = status.level, status.message
+                if condition(values):
+                    found.update(values)
+                    return True
+            return False
+
+        assert spin_until(self.node, check, timeout), f"no matching diagnostics; last: {self.statuses[-1:]}"
+        return found
+
+    def close(self) -> None:
+        self.node.destroy_node()
+
+
+def set_model(probe: Probe, path) -> tuple[bool, str]:
+    client = AsyncParameterClient(probe.node, "policy_node")
+    assert client.wait_for_services(10.0)
+    future = client.set_parameters([Parameter("model_path", value=str(path))])
+    rclpy.spin_until_future_complete(probe.node, future, timeout_sec=10.0)
+    result = future.result().results[0]
+    return result.successful, result.reason

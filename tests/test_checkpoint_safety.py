@@ -9,7 +9,7 @@ import torch
 
 from dmgdp_core.checkpoint import FORMAT, CheckpointError, agent_from_checkpoint, load_checkpoint
 from export.onnx_export import export_checkpoint
-from tests.conftest import SMALL, run_cli
+from tests.helpers import SMALL, run_cli
 
 
 class _RunsCode:

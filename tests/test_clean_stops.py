@@ -15,14 +15,13 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
-from tests.conftest import ROOT  # noqa: E402
+from tests.helpers import ROOT  # noqa: E402
 from tests.ros_helpers import NodeProcess, params, ros_environment, spin_until  # noqa: E402
-from tests.test_policy_node import models, node_env, ros  # noqa: E402,F401
 
 NODES_PER_ROUND, ROUNDS, RATE_HZ = 4, 5, 200.0
 
 
-def test_twenty_stops_under_a_200_hz_stream_exit_0_without_traceback(ros, node_env, models, tmp_path):
+def test_twenty_stops_under_a_200_hz_stream_exit_0_without_traceback(ros, node_env, node_models, tmp_path):
     probe = rclpy.create_node("stop_probe")
     pubs = [probe.create_publisher(Float64MultiArray, f"obs{i}", 1) for i in range(NODES_PER_ROUND)]
     received = [0] * NODES_PER_ROUND
@@ -32,7 +31,7 @@ def test_twenty_stops_under_a_200_hz_stream_exit_0_without_traceback(ros, node_e
     probe.create_timer(1.0 / RATE_HZ, lambda: [p.publish(msg) for p in pubs])
     try:
         for r in range(ROUNDS):
-            nodes = [NodeProcess("policy_node", params(model_path=models["k1"], observation_topic=f"obs{i}",
+            nodes = [NodeProcess("policy_node", params(model_path=node_models["k1"], observation_topic=f"obs{i}",
                                                        action_topic=f"act{i}", observation_timeout_s=60.0),
                                  tmp_path / f"r{r}n{i}.log", env=node_env) for i in range(NODES_PER_ROUND)]
             start = list(received)

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from dmgdp_core.checkpoint import CheckpointError, agent_from_checkpoint, load_checkpoint
-from tests.conftest import DMGDP, ROOT, SMALL, run_cli
+from tests.helpers import DMGDP, ROOT, SMALL, run_cli
 
 
 

@@ -21,7 +21,7 @@ from dmgdp_core.config import TrainConfig  # noqa: E402
 from dmgdp_core.data import DatasetInfo  # noqa: E402
 from dmgdp_core.train import Trainer  # noqa: E402
 from export.onnx_export import export_checkpoint  # noqa: E402
-from tests.conftest import ROOT, run_cli  # noqa: E402
+from tests.helpers import ROOT, run_cli  # noqa: E402
 from tests.ros_helpers import ROS_ENV, NodeProcess, params, ros_environment, spin_until  # noqa: E402
 
 

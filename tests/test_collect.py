@@ -3,7 +3,7 @@
 import json
 
 from dmgdp_core.data import load_dataset
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 
 
 def test_collect_records_a_dataset_the_trainer_can_load(hopper_model, tmp_path, monkeypatch):

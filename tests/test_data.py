@@ -8,7 +8,7 @@ import torch
 
 from dmgdp_core.data import (DatasetError, Episode, Normalizer, ReplayBuffer, load_dataset,
                              transitions_from_episodes)
-from tests.conftest import SHARED_DATASETS
+from tests.helpers import SHARED_DATASETS
 
 
 def test_load_by_id_and_by_path_agree(minari_env):

@@ -6,26 +6,12 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
-import torch
 
-from dmgdp_core.bench import synthetic_transitions
-from dmgdp_core.config import TrainConfig
-from dmgdp_core.data import DatasetInfo, Normalizer
+from dmgdp_core.data import Normalizer
 from dmgdp_core.checkpoint import agent_from_checkpoint
-from dmgdp_core.train import Trainer
 from export import contract as C
 from export.onnx_export import ExportError, export_checkpoint, torch_reference
-from tests.conftest import run_cli
-
-
-def train_tiny(out, algo="dmgdp", obs_dim=7, sampler="literal"):
-    t = synthetic_transitions(obs_dim, 3, size=3000, episode_len=100)
-    info = DatasetInfo("synthetic/tiny", None, None, obs_dim, 3, [-2.0, -1.0, 0.0], [2.0, 1.0, 1.0], None, None,
-                       30, 3000, "0" * 64)
-    cfg = TrainConfig(dataset="synthetic/tiny", algo=algo, steps=30, hidden_dim=32, disc_hidden=(32, 32),
-                      batch_size=64, eval_every=0, log_every=10, checkpoint_every=30, sampler=sampler)
-    Trainer(cfg, out, data=(t, info), progress=False).run()
-    return out / "checkpoint.pt"
+from tests.helpers import run_cli, train_tiny
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import pytest
 from export import contract as C
 from export.onnx_export import export_checkpoint, observation_bounds
 from export.runtime import ModelError, OutOfBoundsObservation, PolicyRuntime
-from tests.test_export import train_tiny
+from tests.helpers import ROOT, run_cli, train_tiny
 
 OBS_DIM = 7
 
@@ -85,8 +85,6 @@ def test_sha256_is_checked_when_expected(models):
 
 
 def test_the_cli_refuses_a_model_with_another_sha256(models):
-    from tests.conftest import run_cli
-
     for command in (("eval", models["k1"], "--episodes", "1"), ("closed-loop", "--model", models["k1"])):
         proc = run_cli(*command, "--expect-sha256", "00" * 32, check=False)
         assert proc.returncode == 2 and "expected " + "00" * 32 in proc.stderr, proc.stderr
@@ -126,8 +124,6 @@ def test_the_shipped_policy_never_reaches_its_own_bounds_in_10_closed_loop_episo
     10 episodes of HalfCheetah-v5 (seeds 100-109, as in the model card), stay inside."""
     import gymnasium as gym
 
-    from tests.conftest import ROOT
-
     runtime = PolicyRuntime(ROOT / "models" / "halfcheetah-medium-dmgdp.onnx", seed=100)
     assert runtime.obs_low is not None, "the shipped model has no observation bounds"
     env = gym.make("HalfCheetah-v5")
@@ -150,8 +146,9 @@ rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from tests.ros_helpers import NodeProcess, params  # noqa: E402
-from tests.test_policy_node import OBS, _set_model, node_env, ros, start  # noqa: E402,F401
+from tests.ros_helpers import NodeProcess, params, set_model  # noqa: E402
+
+OBS = np.linspace(-1.0, 1.0, 7)
 
 
 def _set(probe, **values):
@@ -206,9 +203,9 @@ def test_an_integer_rate_is_a_rate_and_a_pinned_model_reloads_only_with_its_hash
     probe.send(OBS)
     probe.idle(1.0)
     assert len(probe.actions) >= 2, node.log()
-    ok, reason = _set_model(probe, models["k4"])  # another file under the old pin
+    ok, reason = set_model(probe, models["k4"])  # another file under the old pin
     assert not ok and "sha256" in reason
-    ok, reason = _set_model(probe, models["k7"])
+    ok, reason = set_model(probe, models["k7"])
     assert not ok
     ok, reason = _set(probe, model_path=models["k4"], model_sha256=PolicyRuntime(models["k4"]).sha256)
     assert ok, reason
@@ -220,7 +217,7 @@ def test_metadata_lies_are_refused_on_reload_and_the_node_keeps_serving(start, m
     node, probe = start(model_path=models["k1"])
     probe.request(OBS)
     for bad in ("n4", "k7", "garbled"):
-        ok, reason = _set_model(probe, models[bad])
+        ok, reason = set_model(probe, models[bad])
         assert not ok, bad
     probe.request(OBS)
     assert node.alive() and probe.status_where(lambda v: v["reloads_refused"] == "3")["processed"] == "2"

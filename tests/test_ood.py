@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dmgdp_core.scores import auroc
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 
 
 def test_auroc_by_hand():

@@ -10,8 +10,7 @@ import pytest
 from export import contract as C
 from export.onnx_export import export_checkpoint
 from export.runtime import ModelError, ObservationError, PolicyRuntime
-from tests.conftest import ROOT
-from tests.test_export import train_tiny
+from tests.helpers import ROOT, train_tiny
 
 
 @pytest.fixture(scope="module")

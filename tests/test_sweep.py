@@ -2,16 +2,14 @@
 
 import json
 import os
-import signal
 import subprocess
-import sys
 import time
 
 import pytest
 import yaml
 
 from dmgdp_core.sweep import SweepConfig, trial_name
-from tests.conftest import DMGDP, ROOT, run_cli
+from tests.helpers import DMGDP, ROOT, run_cli
 
 TINY = {"name": "tiny", "datasets": ["test/hopper/random-v0"], "algos": ["dmgdp", "dql"], "seeds": [0], "steps": 40,
         "set": {"hidden_dim": 32, "disc_hidden": [32, 32], "batch_size": 64, "eval_every": 20, "eval_episodes": 1,
