@@ -20,11 +20,12 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from dmgdp_ros.processes import stop_process
+from dmgdp_ros.processes import loopback_ros_env, stop_process
 
 BIN = Path(sys.executable).parent
-# Every test session gets a DDS domain of its own, on loopback only: no DDS traffic leaves this machine.
-ROS_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(10 + os.getpid() % 90)}
+# Every test session gets a DDS domain of its own (10..99, below the closed loop's 100..199), on
+# loopback only: no DDS traffic leaves this machine.
+ROS_ENV = {k: loopback_ros_env(base=10, span=90)[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}
 
 
 def ros_environment(extra: dict | None = None) -> dict:

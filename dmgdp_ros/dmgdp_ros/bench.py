@@ -23,7 +23,7 @@ from std_msgs.msg import Float64MultiArray
 
 from export.runtime import PolicyRuntime
 
-from .processes import stop_process
+from .processes import loopback_ros_env, stop_process
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -100,8 +100,7 @@ def _percentiles(x: np.ndarray) -> tuple[float, float]:
 
 
 def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, timer_cycles: int = 10_000) -> dict:
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               ROS_DOMAIN_ID=os.environ.get("DMGDP_BENCH_DOMAIN_ID", str(100 + os.getpid() % 100)))
+    env = loopback_ros_env()
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     bin_dir = Path(sys.executable).parent
     observation = PolicyRuntime(model).reference_observation().astype(np.float64)  # inside the model's bounds

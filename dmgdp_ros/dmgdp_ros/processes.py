@@ -10,6 +10,14 @@ import subprocess
 import sys
 
 _PR_SET_PDEATHSIG = 1
+DOMAIN_ENV = "DMGDP_ROS_DOMAIN_ID"  # pins the domain of the closed loop and the benchmarks
+
+
+def loopback_ros_env(base: int = 100, span: int = 100) -> dict[str, str]:
+    """os.environ for processes that talk DDS on this machine only: discovery on loopback and a domain
+    of their own ($DMGDP_ROS_DOMAIN_ID, else base + pid % span), so concurrent runs do not cross-talk."""
+    domain = os.environ.get(DOMAIN_ENV) or str(base + os.getpid() % span)
+    return dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=domain, OMP_NUM_THREADS="1")
 
 
 def _die_with_parent(parent: int):

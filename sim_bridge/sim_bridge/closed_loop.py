@@ -8,7 +8,6 @@ The policy node runs exactly as it would on a robot (event mode, the model's noi
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dmgdp_ros.processes import start_child, stop_process
+from dmgdp_ros.processes import loopback_ros_env, start_child, stop_process
 
 BIN = Path(sys.executable).parent
 
@@ -51,10 +50,6 @@ class ClosedLoopResult:
                 "ok": not self.problems, "problems": self.problems}
 
 
-def _domain_id() -> str:
-    return os.environ.get("DMGDP_ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
-
-
 def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, mode: str = "lockstep",
                     seed: int = 0, max_episode_steps: int | None = None, action_timeout_s: float = 5.0,
                     log_dir: str | Path | None = None, rate_hz: float = 0.0, record: str | Path | None = None,
@@ -69,8 +64,7 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     log_dir.mkdir(parents=True, exist_ok=True)
     summary_path = log_dir / "episodes.jsonl"
     summary_path.unlink(missing_ok=True)
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=_domain_id(),
-               OMP_NUM_THREADS="1")
+    env = loopback_ros_env()
     env.setdefault("MUJOCO_GL", "egl")  # offscreen rendering for --record (no display needed)
     ref = list(runtime.ref_scores) if runtime.ref_scores else [0.0]
     node_cmd = [str(BIN / "policy_node"), "--ros-args", "-p", f"model_path:={Path(model).resolve()}",
