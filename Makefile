@@ -11,18 +11,24 @@ export OMP_NUM_THREADS ?= 1
 
 MODEL ?= models/halfcheetah-medium-dmgdp.onnx
 
-.PHONY: setup demo toy test test-fast bench clean
+.PHONY: setup demo toy test test-fast bench lock clean
 
 setup: $(STAMP)
 
 # The ROS packages install as pip packages too (console scripts policy_node, sim_bridge); `compat` editable
 # mode puts their folders on sys.path, so `import dmgdp_ros` finds dmgdp_ros/dmgdp_ros.
-$(STAMP): pyproject.toml dmgdp_ros/setup.py sim_bridge/setup.py
+# requirements.lock pins every dependency to the versions the suite passed with (`make lock` rewrites it).
+$(STAMP): pyproject.toml dmgdp_ros/setup.py sim_bridge/setup.py requirements.lock
 	test -x $(PYTHON) || python3 -m venv $(VENV)
-	$(PYTHON) -m pip install --quiet --disable-pip-version-check -e ".[train,ros,sim,dev]"
-	$(PYTHON) -m pip install --quiet --disable-pip-version-check --config-settings editable_mode=compat \
-		-e ./dmgdp_ros -e ./sim_bridge
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check -c requirements.lock -e ".[train,ros,sim,dev]"
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check -c requirements.lock \
+		--config-settings editable_mode=compat -e ./dmgdp_ros -e ./sim_bridge
 	touch $(STAMP)
+
+lock: $(STAMP)
+	{ echo "# The dependency set the test suite passed with (pip freeze of .venv, editable packages left out)."; \
+	  echo "# make installs with it as constraints (pip -c); regenerate after a dependency change: make lock"; \
+	  $(PYTHON) -m pip freeze --exclude-editable; } > requirements.lock
 
 # The shipped DMGDP model served by the ROS 2 node, driving MuJoCo HalfCheetah over topics.
 demo: $(STAMP)

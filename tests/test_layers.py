@@ -80,3 +80,12 @@ def test_imports_only_go_downward():
             if target not in rank or rank[target] >= rank[name]:
                 upward.append(f"{name} imports {target}")
     assert not upward, upward
+
+
+def test_no_unused_imports_or_undefined_names():
+    import subprocess
+    import sys
+
+    folders = ["dmgdp_core", "export", "dmgdp_ros/dmgdp_ros", "sim_bridge/sim_bridge", "tests"]
+    proc = subprocess.run([sys.executable, "-m", "pyflakes", *folders], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
