@@ -125,14 +125,14 @@ def _bench_ood(args: argparse.Namespace) -> int:
 
 
 def _bench_ros(args: argparse.Namespace) -> int:
-    from dmgdp_ros.bench import bench_ros, print_bench_ros
+    from .bench_ros import bench_ros, print_bench_ros
 
     print_bench_ros(bench_ros(args.model, args.requests, args.timer_hz, args.timer_cycles))
     return 0
 
 
 def _closed_loop(args: argparse.Namespace) -> int:
-    from sim_bridge.closed_loop import print_summary, run_closed_loop
+    from .closed_loop import print_summary, run_closed_loop
 
     result = run_closed_loop(args.model, args.env, args.episodes, args.mode, args.seed, args.max_episode_steps,
                              args.action_timeout, args.log_dir, args.rate_hz, args.record, args.expect_sha256)
@@ -144,7 +144,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
 
 
 def _bench_closed_loop(args: argparse.Namespace) -> int:
-    from sim_bridge.closed_loop import ClosedLoopError, bench_closed_loop, print_bench_closed_loop
+    from .closed_loop import ClosedLoopError, bench_closed_loop, print_bench_closed_loop
 
     try:
         result = bench_closed_loop(args.model, args.env, args.episodes, args.realtime_episodes, args.rate_hz)

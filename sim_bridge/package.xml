@@ -7,10 +7,11 @@
   <maintainer email="dmgdp-maintainers@example.com">DMGDP maintainers</maintainer>
   <license>Apache-2.0</license>
 
-  <exec_depend>dmgdp_ros</exec_depend>  <!-- closed_loop starts its policy_node -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <!-- gymnasium[mujoco] comes from pip. -->
 

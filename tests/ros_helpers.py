@@ -20,7 +20,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from dmgdp_ros.processes import loopback_ros_env, stop_process
+from dmgdp_core.processes import loopback_ros_env, stop_process
 
 BIN = Path(sys.executable).parent
 # Every test session gets a DDS domain of its own (10..99, below the closed loop's 100..199), on

@@ -13,7 +13,7 @@ from tests.helpers import ROOT
 LAYERS = [
     # torch-free: what a robot runs
     "export.contract", "dmgdp_core.config", "dmgdp_core.scores", "export.runtime", "dmgdp_core.rollout",
-    "dmgdp_ros.observations", "dmgdp_ros.processes",
+    "dmgdp_ros.observations", "dmgdp_core.processes",
     # the nodes: the runtime and what nodes need
     "dmgdp_ros.policy_node", "sim_bridge.bridge_node",
     # the trainer (torch)
@@ -22,7 +22,7 @@ LAYERS = [
     "dmgdp_core.train", "export.onnx_export",
     # tools
     "dmgdp_core.bench", "dmgdp_core.bench_inference", "dmgdp_core.collect", "dmgdp_core.ood", "dmgdp_core.toy",
-    "dmgdp_core.sweep", "dmgdp_core.report", "dmgdp_ros.bench", "sim_bridge.closed_loop", "dmgdp_core.cli",
+    "dmgdp_core.sweep", "dmgdp_core.report", "dmgdp_core.bench_ros", "dmgdp_core.closed_loop", "dmgdp_core.cli",
 ]
 PACKAGES = ("dmgdp_core", "export", "dmgdp_ros", "sim_bridge")
 

@@ -2,7 +2,7 @@
 
 Every figure comes from one run on one machine: an echo node (subscribe, republish the same data)
 is the floor that DDS and rclpy set; the policy node adds validation, inference and publishing.
-Run as `python -m dmgdp_ros.bench echo` this module is that echo node.
+Run as `python -m dmgdp_core.bench_ros echo` this module is that echo node.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
     driver = _Driver()
     result = {"model": str(model), "requests": count}
     try:
-        for name, command in (("echo", [sys.executable, "-m", "dmgdp_ros.bench", "echo"]), ("rtt", node_cmd)):
+        for name, command in (("echo", [sys.executable, "-m", "dmgdp_core.bench_ros", "echo"]), ("rtt", node_cmd)):
             proc = _start(command, env)
             try:
                 driver.wait_for_peer()

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dmgdp_ros.processes import loopback_ros_env, start_child, stop_process
+from .processes import loopback_ros_env, start_child, stop_process
 
 BIN = Path(sys.executable).parent
 
@@ -159,7 +159,7 @@ def print_summary(s: dict, echo=print) -> None:
 def bench_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, realtime_episodes: int = 10,
                       rate_hz: float = 0.0, seed: int = 0) -> dict:
     """Lockstep steps/s over topics next to the in-process runtime's, and the realtime missed-step rate."""
-    from dmgdp_core.rollout import evaluate_model
+    from .rollout import evaluate_model
 
     quiet = lambda *_: None  # noqa: E731
     in_process = evaluate_model(str(model), episodes, seed, env_id).summary()
