@@ -36,7 +36,7 @@ demo: $(STAMP)
 
 # The paper's Figure 1 task: runs/toy/figure1.png
 toy: $(STAMP)
-	$(VENV)/bin/dmgdp toy --out runs/toy
+	$(VENV)/bin/dmgdp toy --out-dir runs/toy
 
 test: $(STAMP)
 	$(VENV)/bin/pytest tests

@@ -13,6 +13,28 @@ import sys
 from .config import ALGORITHMS, PRECISIONS
 
 
+def _renamed(*old_names: str):
+    """An argparse action that also answers to a flag's old names, with a warning, so that scripts
+    written against an older CLI keep running."""
+    class Renamed(argparse._StoreAction):
+        def __call__(self, parser, namespace, values, option_string=None):
+            if option_string in old_names:
+                print(f"dmgdp: warning: {option_string} is now {self.option_strings[0]}; the old name will go",
+                      file=sys.stderr)
+            super().__call__(parser, namespace, values, option_string)
+    return Renamed
+
+
+class _JsonAlias(argparse.Action):
+    """--json, from when closed-loop printed its JSON line only on request: it always does now."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print("dmgdp: warning: --json is not needed: the JSON line is always printed last", file=sys.stderr)
+
+
 def _train(args: argparse.Namespace) -> int:
     from .config import TrainConfig, parse_overrides
     from .train import Trainer
@@ -138,8 +160,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
                              args.action_timeout, args.log_dir, args.rate_hz, args.record, args.expect_sha256)
     summary = result.summary()
     print_summary(summary)
-    if args.json:
-        print(json.dumps(summary))
+    print(json.dumps(summary))
     return 0 if summary["ok"] else 1
 
 
@@ -158,7 +179,7 @@ def _bench_closed_loop(args: argparse.Namespace) -> int:
 def _collect(args: argparse.Namespace) -> int:
     from .collect import collect
 
-    summary = collect(args.env, args.dataset_id, args.steps, args.model, args.seed, args.root, args.max_episode_steps)
+    summary = collect(args.env, args.dataset_id, args.transitions, args.model, args.seed, args.root, args.max_episode_steps)
     score = summary.get("normalized_score_mean")
     print(f"recorded {summary['dataset_id']}: {summary['transitions']} transitions in {summary['episodes']} episodes "
           f"of {summary['policy']}, return {summary['return_mean']:.1f}"
@@ -206,7 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", required=True, help="Minari id (in MINARI_DATASETS_PATH) or dataset folder")
     p.add_argument("--algo", default="dmgdp", choices=sorted(ALGORITHMS))
     p.add_argument("--steps", type=int, help="gradient steps (default: the config's)")
-    p.add_argument("--out", required=True, help="run folder (checkpoint.pt, metrics.csv, tb/, PNG)")
+    p.add_argument("--run-dir", "--out", dest="out", required=True, action=_renamed("--out"),
+                   help="run folder (checkpoint.pt, metrics.csv, tb/, PNG)")
     p.add_argument("--seed", type=int)
     p.add_argument("--device", help="cpu, cuda, cuda:1 ...")
     p.add_argument("--eval-every", type=int, help="steps between evaluations (0: none)")
@@ -220,8 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", help="checkpoint.pt, or model.onnx (K and noise as exported; seeded by --seed)")
     p.add_argument("--max-episode-steps", type=int, help="time limit (default: the training data's)")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--candidates", type=int, default=50, help="K sampled actions, softmax over min-Q; 1: one sample")
-    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--candidates", type=int, default=50,
+                   help="checkpoints: K sampled actions, softmax over min-Q (1: one sample); models use their own K")
+    p.add_argument("--seed", type=int, default=0, help="policy noise seed; episode k resets with seed + k")
     p.add_argument("--env", help="override the environment id stored in the checkpoint")
     p.add_argument("--sampler", choices=("literal", "posterior"),
                    help="swap the reverse step of a checkpoint's diffusion actor (same weights)")
@@ -231,15 +254,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("toy", help="the paper's Figure 1 task: train dmgdp, dql, td3bc-gan; PNG + JSON")
-    p.add_argument("--out", default="runs/toy")
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--out-dir", "--out", dest="out", default="runs/toy", action=_renamed("--out"),
+                   help="folder for figure1.png and figure1.json")
+    p.add_argument("--steps", type=int, default=3000, help="gradient steps per algorithm")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_toy)
 
     p = sub.add_parser("export", help="export a checkpoint to ONNX, the reverse chain unrolled")
     p.add_argument("checkpoint")
     p.add_argument("--out", required=True, help="the .onnx file to write (atomically)")
-    p.add_argument("--candidates", type=int, default=1, help="K sampled actions, argmax over min-Q in the graph")
+    p.add_argument("--candidates", type=int, default=50,
+                   help="K sampled actions, argmax over min-Q in the graph (the same default as eval)")
     p.add_argument("--verify", action="store_true", help="compare with torch first (max |diff| <= 1e-5)")
     p.set_defaults(func=_export)
 
@@ -257,7 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("collect", help="record a Minari dataset from an ONNX model or random actions")
     p.add_argument("--env", required=True, help="Gymnasium env id, e.g. Hopper-v5")
     p.add_argument("--dataset-id", required=True, help="Minari id, e.g. mine/hopper/expert-v0")
-    p.add_argument("--steps", type=int, required=True, help="at least this many transitions (whole episodes)")
+    p.add_argument("--transitions", "--steps", dest="transitions", type=int, required=True, action=_renamed("--steps"),
+                   help="at least this many transitions (whole episodes)")
     p.add_argument("--model", help="exported .onnx policy (default: uniform random actions)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-episode-steps", type=int)
@@ -273,9 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-episode-steps", type=int, help="time limit (default: the training data's)")
     p.add_argument("--action-timeout", type=float, default=5.0, help="lockstep: seconds before an episode fails")
     p.add_argument("--log-dir", help="node logs and episodes.jsonl (default: a temporary folder)")
-    p.add_argument("--rate-hz", type=float, default=0.0, help="realtime: steps/s (default: the env's control rate)")
+    p.add_argument("--rate-hz", type=float, help="realtime: steps/s (default: the env's control rate)")
     p.add_argument("--record", help="render episode 0 offscreen into this .mp4 or .gif")
-    p.add_argument("--json", action="store_true", help="last line: the summary as one JSON object")
+    p.add_argument("--json", action=_JsonAlias)
     p.add_argument("--expect-sha256", help="refuse the model unless the file has this sha256 (the node's model_sha256)")
     p.set_defaults(func=_closed_loop)
 
@@ -283,13 +309,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help=f"sweep YAML, or a shipped name: {', '.join(shipped_sweeps())}")
     p.add_argument("--address", help="Ray cluster: auto, or ray://host:port (default: start a local Ray)")
     p.add_argument("--resume", action="store_true", help="continue a sweep whose driver was stopped or killed")
-    p.add_argument("--out", help="sweep folder (default: runs/sweeps/NAME)")
+    p.add_argument("--sweep-dir", "--out", dest="out", action=_renamed("--out"),
+                   help="sweep folder (default: runs/sweeps/NAME)")
     p.set_defaults(func=_sweep)
 
     p = sub.add_parser("report", help="Markdown + CSV table and plots from a sweep folder")
     p.add_argument("sweep_dir")
     p.add_argument("--title")
-    p.add_argument("--out", help="folder for report.md, report.csv and the plots (default: SWEEP_DIR)")
+    p.add_argument("--out-dir", "--out", dest="out", action=_renamed("--out"),
+                   help="folder for report.md, report.csv and the plots (default: SWEEP_DIR)")
     p.add_argument("--notes", help="a Markdown file printed under the title (what to read into the numbers)")
     p.set_defaults(func=_report)
 
@@ -300,7 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--obs-dim", type=int, default=17)
     p.add_argument("--act-dim", type=int, default=6)
     p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--steps", type=int, default=200, help="timed gradient steps per precision")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--precision", default="both", choices=[*PRECISIONS, "both"],
@@ -331,7 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env")
     p.add_argument("--episodes", type=int, default=3, help="lockstep and in-process episodes")
     p.add_argument("--realtime-episodes", type=int, default=10)
-    p.add_argument("--rate-hz", type=float, default=0.0, help="realtime rate (default: the env's control rate)")
+    p.add_argument("--rate-hz", type=float, help="realtime rate (default: the env's control rate)")
     p.set_defaults(func=_bench_closed_loop)
     return parser
 

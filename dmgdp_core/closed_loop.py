@@ -52,7 +52,7 @@ class ClosedLoopResult:
 
 def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, mode: str = "lockstep",
                     seed: int = 0, max_episode_steps: int | None = None, action_timeout_s: float = 5.0,
-                    log_dir: str | Path | None = None, rate_hz: float = 0.0, record: str | Path | None = None,
+                    log_dir: str | Path | None = None, rate_hz: float | None = None, record: str | Path | None = None,
                     expect_sha256: str | None = None, echo=print) -> ClosedLoopResult:
     from export.runtime import PolicyRuntime
 
@@ -77,8 +77,9 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                   "-p", f"episodes:={episodes}", "-p", f"seed:={seed}",
                   "-p", f"max_episode_steps:={max_episode_steps or runtime.max_episode_steps or 0}",
                   "-p", f"summary_path:={summary_path}", "-p", f"action_timeout_s:={action_timeout_s}",
-                  "-p", f"realtime_rate_hz:={float(rate_hz)}",
                   "-p", f"ref_scores:=[{','.join(str(float(v)) for v in ref)}]"]
+    if rate_hz is not None:  # else the bridge steps at the environment's control rate
+        bridge_cmd += ["-p", f"realtime_rate_hz:={float(rate_hz)}"]
     if record:  # rcl cannot parse an empty `-p name:=`
         bridge_cmd += ["-p", f"record_path:={Path(record).resolve()}"]
     echo(f"closed loop: {Path(model).name} on {env_id}, {episodes} episode(s), {mode}, seed {seed}, "
@@ -157,7 +158,7 @@ def print_summary(s: dict, echo=print) -> None:
 
 
 def bench_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, realtime_episodes: int = 10,
-                      rate_hz: float = 0.0, seed: int = 0) -> dict:
+                      rate_hz: float | None = None, seed: int = 0) -> dict:
     """Lockstep steps/s over topics next to the in-process runtime's, and the realtime missed-step rate."""
     from .rollout import evaluate_model
 
@@ -174,7 +175,7 @@ def bench_closed_loop(model: str | Path, env_id: str | None = None, episodes: in
             "lockstep_over_in_process": lockstep["steps_per_s"] / in_process["steps_per_s"],
             "lockstep_returns_equal": lockstep["returns"] == in_process["returns"],
             "lockstep_rtt_p50_us": lockstep["rtt_p50_us"], "lockstep_rtt_p99_us": lockstep["rtt_p99_us"],
-            "realtime_rate_hz": rate_hz or None, "realtime_steps_per_s": realtime["steps_per_s"],
+            "realtime_rate_hz": rate_hz, "realtime_steps_per_s": realtime["steps_per_s"],
             "realtime_steps": steps, "realtime_missed": realtime["missed"],
             "realtime_missed_fraction": realtime["missed"] / steps if steps else None}
 

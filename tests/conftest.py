@@ -39,7 +39,7 @@ def minari_env(datasets_root, monkeypatch) -> Path:
 def hopper_model(datasets_root, tmp_path_factory) -> Path:
     """A small dmgdp model trained on the recorded Hopper data (time limit 50), exported with K = 2."""
     root = tmp_path_factory.mktemp("hopper_model")
-    run_cli("train", "--dataset", "test/hopper/random-v0", "--steps", "40", "--out", str(root / "run"),
+    run_cli("train", "--dataset", "test/hopper/random-v0", "--steps", "40", "--run-dir", str(root / "run"),
             "--eval-every", "0", *SMALL, "--set", "checkpoint_every=40", env_root=datasets_root)
     run_cli("export", str(root / "run" / "checkpoint.pt"), "--out", str(root / "hopper.onnx"), "--candidates", "2",
             env_root=datasets_root)

@@ -25,7 +25,7 @@ class _RunsCode:
 @pytest.fixture(scope="module")
 def small_run(datasets_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("safe") / "run"
-    run_cli("train", "--dataset", "test/hopper/random-v0", "--steps", "30", "--out", str(out), "--eval-every", "0",
+    run_cli("train", "--dataset", "test/hopper/random-v0", "--steps", "30", "--run-dir", str(out), "--eval-every", "0",
             *SMALL, "--set", "checkpoint_every=30", env_root=datasets_root)
     return out
 
@@ -54,7 +54,7 @@ def test_crafted_pickle_is_refused_by_every_reader_and_nothing_runs(small_run, d
     commands = [
         ("export", str(evil), "--out", str(tmp_path / "x.onnx")),
         ("eval", str(evil), "--episodes", "1"),
-        ("train", "--dataset", "test/hopper/random-v0", "--steps", "40", "--out", str(resume_dir), "--resume",
+        ("train", "--dataset", "test/hopper/random-v0", "--steps", "40", "--run-dir", str(resume_dir), "--resume",
          *SMALL),
         ("bench", "inference", "--model", str(model), "--checkpoint", str(evil), "--iters", "5"),
     ]

@@ -25,7 +25,7 @@ def read_rows(path):
 def trained(datasets_root, tmp_path_factory):
     """A short dmgdp run with evaluation, shared by the tests below."""
     out = tmp_path_factory.mktemp("run") / "dmgdp"
-    run_cli("train", "--dataset", "test/hopper/random-v0", "--algo", "dmgdp", "--steps", "600", "--out", str(out),
+    run_cli("train", "--dataset", "test/hopper/random-v0", "--algo", "dmgdp", "--steps", "600", "--run-dir", str(out),
             "--eval-every", "300", "--eval-episodes", "2", *SMALL, "--set", "log_every=50",
             "--set", "discount=0.9", "--set", "eval_candidates=4", env_root=datasets_root)
     return out
@@ -63,11 +63,11 @@ def test_eval_reports_returns_and_normalised_score(trained, datasets_root):
 def test_killed_run_resumes_to_the_same_parameters(datasets_root, tmp_path):
     args = ["train", "--dataset", "test/hopper/random-v0", "--algo", "dmgdp", "--steps", "1500", *SMALL,
             "--eval-every", "0", "--set", "checkpoint_every=100", "--set", "log_every=100"]
-    run_cli(*args, "--out", str(tmp_path / "straight"), env_root=datasets_root)
+    run_cli(*args, "--run-dir", str(tmp_path / "straight"), env_root=datasets_root)
 
     out = tmp_path / "killed"
     env = dict(os.environ, MINARI_DATASETS_PATH=str(datasets_root), OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([*DMGDP, *args, "--out", str(out)], cwd=ROOT, env=env,
+    proc = subprocess.Popen([*DMGDP, *args, "--run-dir", str(out)], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while not (out / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
@@ -78,7 +78,7 @@ def test_killed_run_resumes_to_the_same_parameters(datasets_root, tmp_path):
     killed_at = load_checkpoint(out / "checkpoint.pt")["step"]
     assert 100 <= killed_at < 1500
 
-    run_cli(*args, "--out", str(out), "--resume", env_root=datasets_root)
+    run_cli(*args, "--run-dir", str(out), "--resume", env_root=datasets_root)
     a, _ = agent_from_checkpoint(tmp_path / "straight" / "checkpoint.pt")
     b, payload = agent_from_checkpoint(out / "checkpoint.pt")
     assert payload["step"] == 1500
@@ -97,7 +97,7 @@ def test_train_refuses_to_overwrite_and_resume_refuses_other_settings(trained, d
 
 
 def test_missing_dataset_is_a_clear_cli_error(datasets_root, tmp_path):
-    proc = run_cli("train", "--dataset", "test/none/missing-v0", "--out", str(tmp_path / "x"), "--steps", "5",
+    proc = run_cli("train", "--dataset", "test/none/missing-v0", "--run-dir", str(tmp_path / "x"), "--steps", "5",
                    env_root=datasets_root, check=False)
     assert proc.returncode == 2 and "not found" in proc.stderr and "MINARI_DATASETS_PATH" in proc.stderr
 
@@ -136,7 +136,7 @@ def test_bench_train_step_prints_json_last(tmp_path):
 
 
 def test_toy_writes_figure1_png_and_json(tmp_path):
-    run_cli("toy", "--out", str(tmp_path / "toy"), "--steps", "40")
+    run_cli("toy", "--out-dir", str(tmp_path / "toy"), "--steps", "40")
     summary = json.loads((tmp_path / "toy" / "figure1.json").read_text())
     assert set(summary["figures"]) == {"behaviour", "dmgdp", "dql", "td3bc-gan"}
     for figures in summary["figures"].values():
@@ -154,3 +154,23 @@ def test_toy_figures_by_hand():
     assert f.high_reward_fraction == pytest.approx(2 / 3)  # the third sample is outside the centre disk
     assert f.off_support_fraction == pytest.approx(1 / 3)  # and far from every data action
     assert f.center_coverage == 1.0  # the one high-reward data action has a sample next to it
+
+
+def test_renamed_flags_keep_their_old_names_with_a_warning(capsys):
+    from dmgdp_core.cli import build_parser
+
+    parser = build_parser()
+    cases = [(["train", "--dataset", "d", "--out", "r"], "out", "r", "--out is now --run-dir"),
+             (["toy", "--out", "t"], "out", "t", "--out is now --out-dir"),
+             (["sweep", "cfg", "--out", "s"], "out", "s", "--out is now --sweep-dir"),
+             (["report", "s", "--out", "o"], "out", "o", "--out is now --out-dir"),
+             (["collect", "--env", "E", "--dataset-id", "x/y/z-v0", "--steps", "9"], "transitions", 9,
+              "--steps is now --transitions"),
+             (["closed-loop", "--model", "m.onnx", "--json"], "model", "m.onnx", "--json is not needed")]
+    for argv, dest, value, warning in cases:
+        assert getattr(parser.parse_args(argv), dest) == value
+        assert warning in capsys.readouterr().err
+    assert parser.parse_args(["train", "--dataset", "d", "--run-dir", "r"]).out == "r"
+    assert capsys.readouterr().err == ""  # the new names are quiet
+    eval_args, export_args = parser.parse_args(["eval", "m.onnx"]), parser.parse_args(["export", "c.pt", "--out", "m"])
+    assert eval_args.candidates == export_args.candidates == 50 and eval_args.seed == 0

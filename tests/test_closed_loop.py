@@ -40,7 +40,7 @@ def cheetah_model(tmp_path_factory):
 
 
 def closed_loop(model, *args, log_dir):
-    proc = run_cli("closed-loop", "--model", str(model), "--json", "--log-dir", str(log_dir), *args, check=False,
+    proc = run_cli("closed-loop", "--model", str(model), "--log-dir", str(log_dir), *args, check=False,
                    timeout=300)
     return proc, json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -129,7 +129,7 @@ def test_a_killed_policy_node_fails_the_run_clearly_and_leaves_no_orphans(cheeta
     log_dir = tmp_path / "logs"
     env = ros_environment({"DMGDP_ROS_DOMAIN_ID": str(int(ROS_ENV["ROS_DOMAIN_ID"]) + 100)})
     cli = subprocess.Popen([sys.executable, "-m", "dmgdp_core.cli", "closed-loop", "--model", str(cheetah_model),
-                            "--episodes", "20", "--action-timeout", "1.0", "--log-dir", str(log_dir), "--json"],
+                            "--episodes", "20", "--action-timeout", "1.0", "--log-dir", str(log_dir)],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
     try:
         deadline = time.monotonic() + 120

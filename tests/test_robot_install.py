@@ -39,7 +39,7 @@ def _json_last(proc) -> dict:
 def test_serving_commands_run_without_torch(no_torch, hopper_model, tmp_path):
     model = str(hopper_model)
     assert _json_last(no_torch("eval", model, "--episodes", "2"))["return_mean"] is not None
-    assert _json_last(no_torch("closed-loop", "--model", model, "--episodes", "2", "--json"))["ok"]
+    assert _json_last(no_torch("closed-loop", "--model", model, "--episodes", "2"))["ok"]
     assert _json_last(no_torch("bench", "inference", "--model", model, "--iters", "50"))["onnx_p50_us"] > 0
     assert _json_last(no_torch("bench", "ros", "--model", model, "--requests", "50", "--timer-cycles", "100"))
     bench = _json_last(no_torch("bench", "closed-loop", "--model", model, "--episodes", "1", "--realtime-episodes", "1"))
@@ -50,7 +50,7 @@ def test_serving_commands_run_without_torch(no_torch, hopper_model, tmp_path):
     assert (tmp_path / "data" / "robot" / "hopper" / "policy-v0").is_dir()
 
 
-@pytest.mark.parametrize("command", [("train", "--dataset", "x", "--out", "y"), ("export", "c.pt", "--out", "m.onnx")])
+@pytest.mark.parametrize("command", [("train", "--dataset", "x", "--run-dir", "y"), ("export", "c.pt", "--out", "m.onnx")])
 def test_training_commands_name_the_extra_they_need(no_torch, command):
     proc = no_torch(*command, serving=False)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr

@@ -42,7 +42,7 @@ def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
 def test_a_missing_dataset_stops_a_local_sweep_before_any_trial(tmp_path):
     config = tmp_path / "missing.yaml"
     config.write_text(yaml.safe_dump({**TINY, "datasets": ["test/hopper/nowhere-v0"]}))
-    proc = run_cli("sweep", str(config), "--out", str(tmp_path / "sweep"), check=False, env_root=tmp_path)
+    proc = run_cli("sweep", str(config), "--sweep-dir", str(tmp_path / "sweep"), check=False, env_root=tmp_path)
     assert proc.returncode == 2 and "test/hopper/nowhere-v0" in proc.stderr and "MINARI_DATASETS_PATH" in proc.stderr
     assert not (tmp_path / "sweep").exists()
 
@@ -56,7 +56,7 @@ def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_ro
     config.write_text(yaml.safe_dump(TINY))
     out = tmp_path / "sweep"
     env = dict(os.environ, MINARI_DATASETS_PATH=str(datasets_root), OMP_NUM_THREADS="1")
-    driver = subprocess.Popen([*DMGDP, "sweep", str(config), "--out", str(out)], cwd=ROOT, env=env,
+    driver = subprocess.Popen([*DMGDP, "sweep", str(config), "--sweep-dir", str(out)], cwd=ROOT, env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     checkpoints = lambda: list((out / "runs").glob("*/checkpoint.pt"))  # noqa: E731
     deadline = time.monotonic() + 300
@@ -71,7 +71,7 @@ def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_ro
         time.sleep(0.2)
     killed_at = {p.parent.name for p in checkpoints()}
 
-    resumed = run_cli("sweep", str(config), "--out", str(out), "--resume", env_root=datasets_root)
+    resumed = run_cli("sweep", str(config), "--sweep-dir", str(out), "--resume", env_root=datasets_root)
     result = json.loads(resumed.stdout.strip().splitlines()[-1])
     assert result == {**result, "trials": 2, "failed": 0, "restored": True}
     for run in (out / "runs").iterdir():
@@ -83,7 +83,7 @@ def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_ro
 
     report_dir, notes = tmp_path / "report", tmp_path / "notes.md"
     notes.write_text("Read these numbers as a smoke test.\n")
-    report = json.loads(run_cli("report", str(out), "--out", str(report_dir), "--notes", str(notes)).stdout.strip().splitlines()[-1])
+    report = json.loads(run_cli("report", str(out), "--out-dir", str(report_dir), "--notes", str(notes)).stdout.strip().splitlines()[-1])
     assert report["columns"] == ["dmgdp", "dql"] and report["rows"] == 1 and not report["unfinished"]
     table = (report_dir / "report.md").read_text()
     assert "| test/hopper/random-v0 |" in table and "**" in table and "±" in table
@@ -91,6 +91,6 @@ def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_ro
     # the killed driver wrote no session; the resumed one did, with its command and machine
     sessions = [json.loads(line) for line in (out / "sessions.jsonl").read_text().splitlines()]
     assert len(sessions) == 1 and sessions[0]["resume"] and sessions[0]["trials"] == 2 and sessions[0]["wall_s"] > 0
-    assert "## How this was made" in table and f"dmgdp sweep {config} --out {out} --resume" in table
+    assert "## How this was made" in table and f"dmgdp sweep {config} --sweep-dir {out} --resume" in table
     assert all(os.path.getsize(p) > 0 for p in report["plots"])
     assert any("diagnostics_test_hopper_random-v0.png" in p for p in report["plots"]), report["plots"]
