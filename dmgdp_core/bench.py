@@ -70,7 +70,7 @@ PROFILE_GROUPS = {
 
 def profile_train_step(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torch.Generator, steps: int = 20) -> dict:
     """Self CPU time per step of each PROFILE_GROUPS group, the rest as 'other', and the top ops."""
-    from torch.profiler import ProfilerActivity, profile
+    from torch.profiler import ProfilerActivity, profile  # only with --profile
 
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(steps):
@@ -90,7 +90,7 @@ def profile_train_step(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torc
 def matmul_gflop_per_step(agent: Agent, buffer: ReplayBuffer, batch: int, gen: torch.Generator) -> float:
     """Multiply-add FLOPs of every mm / addmm / bmm in an actor step and a critic-only step, averaged
     (the actor is updated every other step), counted at the dispatcher."""
-    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils._python_dispatch import TorchDispatchMode  # private torch API: only with --profile
 
     aten = torch.ops.aten
 

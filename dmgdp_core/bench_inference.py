@@ -45,7 +45,7 @@ def bench_inference(model: str | Path, checkpoint: str | Path | None = None, ite
 def _torch_eager_us(runtime: PolicyRuntime, checkpoint: str | Path, iters: int, warmup: int) -> np.ndarray:
     """The same chain in torch eager, from the checkpoint the model was exported from (checked by hash:
     the model names its checkpoint by sha256 only, never by a path that would be loaded)."""
-    import torch  # the [train] extra
+    import torch  # the [train] extra, with the torch stack below: only given --checkpoint
 
     from dmgdp_core.checkpoint import agent_from_checkpoint
     from dmgdp_core.data import Normalizer

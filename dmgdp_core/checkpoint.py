@@ -20,6 +20,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from .agent import Agent
+from .config import TrainConfig
+
 FORMAT = "dmgdp-checkpoint"
 FORMAT_VERSION = 2
 UPGRADE_COMMAND = "dmgdp upgrade-checkpoint"
@@ -152,9 +155,6 @@ def upgrade_checkpoint(path: str | os.PathLike, out: str | os.PathLike | None = 
 
 def agent_from_checkpoint(path: str | os.PathLike):
     """(agent, payload) from a checkpoint file, with the agent's networks restored."""
-    from .agent import Agent
-    from .config import TrainConfig
-
     payload = load_checkpoint(path)
     try:
         config = TrainConfig.from_dict(payload["config"])

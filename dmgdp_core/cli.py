@@ -12,6 +12,9 @@ import sys
 
 from .config import ALGORITHMS, PRECISIONS
 
+# Each command imports what it needs inside its function: the CLI itself loads no torch, Gymnasium,
+# ROS or Ray, so a robot install (no torch) runs the serving commands and `--help` is instant.
+
 
 def _renamed(*old_names: str):
     """An argparse action that also answers to a flag's old names, with a warning, so that scripts

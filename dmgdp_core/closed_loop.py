@@ -18,7 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from export.runtime import PolicyRuntime
+
 from .processes import loopback_ros_env, start_child, stop_process
+from .rollout import evaluate_model
 
 BIN = Path(sys.executable).parent
 
@@ -54,8 +57,6 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                     seed: int = 0, max_episode_steps: int | None = None, action_timeout_s: float = 5.0,
                     log_dir: str | Path | None = None, rate_hz: float | None = None, record: str | Path | None = None,
                     expect_sha256: str | None = None, echo=print) -> ClosedLoopResult:
-    from export.runtime import PolicyRuntime
-
     runtime = PolicyRuntime(model, expect_sha256=expect_sha256)  # refuses a bad model before any process starts
     env_id = env_id or runtime.env_id
     if not env_id:
@@ -160,8 +161,6 @@ def print_summary(s: dict, echo=print) -> None:
 def bench_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, realtime_episodes: int = 10,
                       rate_hz: float | None = None, seed: int = 0) -> dict:
     """Lockstep steps/s over topics next to the in-process runtime's, and the realtime missed-step rate."""
-    from .rollout import evaluate_model
-
     quiet = lambda *_: None  # noqa: E731
     in_process = evaluate_model(str(model), episodes, seed, env_id).summary()
     lockstep = run_closed_loop(model, env_id, episodes, "lockstep", seed, echo=quiet).summary()

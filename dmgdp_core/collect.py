@@ -8,6 +8,9 @@ from typing import Callable
 
 import numpy as np
 
+from export.runtime import PolicyRuntime
+
+from .rollout import OnnxPolicy
 from .scores import normalized_score, reference_scores
 
 
@@ -33,7 +36,7 @@ def record_dataset(env_id: str, dataset_id: str, steps: int, policy: Callable[[n
                    description: str = "recorded by dmgdp", algorithm_name: str | None = None):
     """Whole episodes until at least `steps` transitions; terminations and truncations kept apart.
     Reference scores (D4RL random / expert) go into the metadata when the env is a known task."""
-    import gymnasium as gym
+    import gymnasium as gym  # the [sim] extra, imported by the commands that simulate, not with the CLI
     import minari
     from minari.data_collector import EpisodeBuffer
 
@@ -72,16 +75,11 @@ def record_dataset(env_id: str, dataset_id: str, steps: int, policy: Callable[[n
 def collect(env_id: str, dataset_id: str, steps: int, model: str | None = None, seed: int = 0,
             root: str | os.PathLike | None = None, max_episode_steps: int | None = None) -> dict:
     """`dmgdp collect`: random actions, or an exported model through the torch-free runtime."""
+    import gymnasium as gym  # the [sim] extra
     import minari
-
-    from .rollout import OnnxPolicy
 
     policy, name = None, "random actions"
     if model is not None:
-        import gymnasium as gym
-
-        from export.runtime import PolicyRuntime
-
         env = gym.make(env_id)
         obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
         env.close()

@@ -137,7 +137,7 @@ def _check_episode(n: int, ep: Episode) -> None:
 
 def open_dataset(id_or_path: str):
     """The MinariDataset (metadata only, no episodes read), or a DatasetError naming what is missing."""
-    import minari
+    import minari  # Minari (with h5py and Gymnasium) loads only when data is read
     from minari.dataset.minari_dataset import MinariDataset
 
     path = Path(id_or_path)

@@ -8,7 +8,9 @@ import torch
 
 from export.runtime import action_scale
 
-from .data import Normalizer
+from .checkpoint import CheckpointError, agent_from_checkpoint
+from .config import SAMPLERS
+from .data import Normalizer, load_dataset
 from .rollout import EvalResult, run_episodes
 from .scores import reference_scores
 
@@ -31,9 +33,6 @@ class TorchPolicy:
 def load_for_eval(path: str, sampler: str | None = None):
     """(agent, payload) in eval mode; `sampler` swaps the reverse step of a diffusion actor (same
     weights), to compare samplers on one trained denoiser."""
-    from .checkpoint import agent_from_checkpoint
-    from .config import SAMPLERS
-
     agent, payload = agent_from_checkpoint(path)
     agent.eval()
     if sampler is not None:
@@ -46,8 +45,6 @@ def load_for_eval(path: str, sampler: str | None = None):
 def evaluate_checkpoint(path: str, episodes: int = 10, candidates: int = 50, seed: int = 100,
                         env_id: str | None = None, max_episode_steps: int | None = None,
                         sampler: str | None = None) -> EvalResult:
-    from .checkpoint import CheckpointError
-
     agent, payload = load_for_eval(path, sampler)
     info = payload["dataset"]
     env_id = env_id or info.get("env_id")
@@ -66,8 +63,6 @@ def sample_fit(path: str, samples: int = 10_000, seed: int = 0, sampler: str | N
     training data: mean squared distance to the state's own data action, the per-dimension
     Wasserstein-1 distance between sampled and data action marginals, and the share of saturated
     components (|a| > 0.99) in each."""
-    from .data import load_dataset
-
     agent, payload = load_for_eval(path, sampler)
     transitions, _ = load_dataset(payload["config"]["dataset"])
     rng = np.random.default_rng(seed)

@@ -18,6 +18,8 @@ import json
 
 import numpy as np
 
+from export.runtime import PolicyRuntime
+
 from .scores import auroc
 
 
@@ -47,11 +49,9 @@ def _pair_scores(runtime, observations, prev_observations, prev_actions) -> np.n
 
 def bench_ood(model: str, episodes: int = 3, seed: int = 0, env_id: str | None = None,
               max_episode_steps: int | None = None) -> dict:
-    import gymnasium as gym
+    import gymnasium as gym  # the [sim] extra
 
-    from export.runtime import PolicyRuntime
-
-    from .data import load_dataset
+    from .data import load_dataset  # torch (the dataset loader): the training data's spread
 
     runtime = PolicyRuntime(model, seed=seed, out_of_bounds="allow")  # the score itself, bounds included
     env_id = env_id or runtime.env_id

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .plots import pyplot
+from .sweep import SESSIONS
 
 
 def _read_eval(run: Path) -> list[tuple[int, float]]:
@@ -113,8 +114,6 @@ def _setup_line(sweep: dict, runs: list[dict]) -> str:
 
 def _sessions_section(sweep_dir: Path) -> list[str]:
     """How the sweep was made: one line per driver session recorded by `dmgdp sweep`."""
-    from .sweep import SESSIONS
-
     path = sweep_dir / SESSIONS
     if not path.exists():
         return []

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from export.runtime import PolicyRuntime
+
 from .scores import normalized_score
 
 
@@ -31,7 +33,7 @@ class EvalResult:
 def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
                  ref: tuple[float, float] | None = None, max_episode_steps: int | None = None) -> EvalResult:
     """Roll out `episodes` episodes, seeds seed, seed + 1, ..., in a fresh Gymnasium env."""
-    import gymnasium as gym
+    import gymnasium as gym  # the [sim] extra: a runtime-only install imports this module without it
 
     env = gym.make(env_id, max_episode_steps=max_episode_steps)
     returns, lengths = [], []
@@ -67,8 +69,6 @@ def evaluate_model(path: str, episodes: int = 10, seed: int = 100, env_id: str |
                    max_episode_steps: int | None = None, expect_sha256: str | None = None) -> EvalResult:
     """Episodes seed, seed + 1, ... with the runtime's noise seeded by `seed`: what `dmgdp closed-loop
     --seed` does over topics, so both give the same returns."""
-    from export.runtime import PolicyRuntime
-
     runtime = PolicyRuntime(path, seed=seed, expect_sha256=expect_sha256)
     env_id = env_id or runtime.env_id
     if not env_id:

@@ -24,12 +24,18 @@ A sweep config (YAML):
 
 from __future__ import annotations
 
+import datetime
 import itertools
 import json
 import os
+import platform
+import subprocess
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from .config import ALGORITHMS, TrainConfig
 
 SHIPPED = Path(__file__).parent / "sweeps"
 SESSIONS = "sessions.jsonl"
@@ -57,7 +63,7 @@ class SweepConfig:
     @classmethod
     def load(cls, path_or_name: str | os.PathLike) -> "SweepConfig":
         """A YAML file, or the name of a shipped config (dmgdp_core/sweeps/NAME.yaml)."""
-        import yaml
+        import yaml  # pyyaml, the [train] extra: the CLI imports this module to list the shipped configs
 
         path = Path(path_or_name)
         if not path.exists() and (SHIPPED / f"{path_or_name}.yaml").exists():
@@ -77,8 +83,6 @@ class SweepConfig:
         return config
 
     def validate(self) -> None:
-        from .config import ALGORITHMS, TrainConfig
-
         if self.algos and self.variants:
             raise ValueError(f"sweep {self.name}: give algos or variants, not both")
         for label, variant in self.variants.items():
@@ -116,8 +120,7 @@ def trial_name(point: dict[str, Any]) -> str:
 def train_trial(point: dict[str, Any], sweep_dir: str, steps: int, fixed: dict[str, Any],
                 report=None) -> dict:
     """One grid point, resumable: the body of a Ray trial (also callable without Ray)."""
-    from .config import TrainConfig
-    from .train import CHECKPOINT_NAME, Trainer
+    from .train import CHECKPOINT_NAME, Trainer  # torch
 
     out = Path(sweep_dir) / "runs" / trial_name(point)
     overrides = {**fixed, **point.get("variant", {}), **point["hparams"], "seed": point["seed"], "steps": steps}
@@ -136,7 +139,7 @@ def _scores(summary: dict) -> dict:
 
 
 def _ray_trial(params: dict) -> None:
-    from ray import tune
+    from ray import tune  # the [train] extra
 
     final = train_trial(params["point"], params["sweep_dir"], params["steps"], params["fixed"], report=tune.report)
     # a last report so Tune records the finished trial's final score
@@ -148,7 +151,7 @@ def check_datasets(config: SweepConfig) -> None:
     """On a local Ray the trials see this machine's datasets: a missing one fails here, once, with
     the loader's message, instead of every trial failing twice. (A cluster's nodes may hold data the
     driver does not, so there the trials report it.)"""
-    from .data import open_dataset
+    from .data import open_dataset  # torch
 
     for dataset in config.datasets:
         open_dataset(dataset)
@@ -156,9 +159,7 @@ def check_datasets(config: SweepConfig) -> None:
 
 def machine_description() -> dict[str, Any]:
     """What ran the sweep driver (on a cluster the trials ran elsewhere: see Ray's resources)."""
-    import platform
-
-    import torch
+    import torch  # the machine's torch build and GPUs
 
     cpu = next((line.split(":", 1)[1].strip() for line in _read_lines("/proc/cpuinfo")
                 if line.startswith("model name")), platform.processor() or platform.machine())
@@ -176,8 +177,6 @@ def _read_lines(path: str) -> list[str]:
 
 
 def _git_commit() -> str | None:
-    import subprocess
-
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
                              text=True, timeout=10)
@@ -197,9 +196,6 @@ def record_session(sweep_dir: Path, session: dict[str, Any]) -> None:
 
 def run_sweep(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | None = None,
               resume: bool = False, command: str | None = None) -> dict:
-    import datetime
-    import time
-
     started, clock = datetime.datetime.now(datetime.timezone.utc), time.monotonic()
     result = _run_tuner(config, sweep_dir, address, resume)
     record_session(Path(result["sweep_dir"]), {
@@ -210,7 +206,7 @@ def run_sweep(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | 
 
 
 def _run_tuner(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | None, resume: bool) -> dict:
-    import ray
+    import ray  # the [train] extra
     from ray import tune
 
     if address is None:

@@ -16,6 +16,7 @@ from tqdm import tqdm
 from .agent import Agent
 from .checkpoint import CheckpointError, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .config import TrainConfig
+from .plots import plot_learning_curves
 from .data import DatasetInfo, Normalizer, ReplayBuffer, Transitions, load_dataset
 from .evaluate import TorchPolicy
 from .rollout import run_episodes
@@ -91,7 +92,7 @@ class Trainer:
         cfg = self.config
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-        from torch.utils.tensorboard import SummaryWriter
+        from torch.utils.tensorboard import SummaryWriter  # loads tensorboard: only when a run starts
 
         writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.start_step or None)
         sums: dict[str, torch.Tensor] = {}
@@ -189,6 +190,4 @@ class Trainer:
         })
 
     def plot(self) -> None:
-        from .plots import plot_learning_curves
-
         plot_learning_curves(self.out_dir)

@@ -19,11 +19,15 @@ import json
 from pathlib import Path
 
 import numpy as np
+import onnx
+import onnxruntime as ort
 import torch
+from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
 from dmgdp_core.checkpoint import agent_from_checkpoint, atomic_write
-from dmgdp_core.data import Normalizer
+from dmgdp_core.data import DatasetError, Normalizer, load_dataset
+from dmgdp_core.policies import DiffusionPolicy
 from dmgdp_core.scores import reference_scores
 
 from . import contract as C
@@ -44,8 +48,6 @@ class GraphBuilder:
     """A thin helper over onnx.helper: named initializers and nodes with fresh output names."""
 
     def __init__(self):
-        from onnx import helper, numpy_helper
-
         self.helper, self.numpy_helper = helper, numpy_helper
         self.nodes, self.initializers, self._count = [], [], 0
 
@@ -107,8 +109,6 @@ def _reverse_step(g: GraphBuilder, sched, a: str, pre: str, tail: list[nn.Linear
 
 def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidates: int):
     """The ONNX GraphProto of the policy. Only diffusion actors export (their chain is the product)."""
-    from dmgdp_core.policies import DiffusionPolicy
-
     actor = agent.actor
     if not isinstance(actor, DiffusionPolicy):
         raise ExportError(f"only diffusion policies export; this checkpoint's algo is {agent.config.algo!r}")
@@ -176,8 +176,6 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
     else:  # no discriminator: a constant 1 per row, shaped like q_value
         g.nodes.append(g.helper.make_node("Add", [g.op("Mul", q_sel, g.const(0.0)), g.const(1.0)], [C.OOD_SCORE]))
 
-    from onnx import TensorProto
-
     vi = g.helper.make_tensor_value_info
     inputs = [vi(C.OBSERVATION, TensorProto.FLOAT, ["batch", obs_dim]),
               vi(C.NOISE, TensorProto.FLOAT, ["batch", k, n + 1, act_dim]),
@@ -214,8 +212,6 @@ def torch_reference(agent, normalizer: Normalizer, action_low, action_high, obs,
 
 
 def _training_data(dataset: str):
-    from dmgdp_core.data import DatasetError, load_dataset
-
     try:
         return load_dataset(dataset)[0]
     except DatasetError:
@@ -247,8 +243,6 @@ def observation_bounds(observations: np.ndarray, margin: float = C.OBS_BOUNDS_MA
 def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int = 1, verify: bool = False,
                       verify_samples: int = 64, tolerance: float = 1e-5) -> dict:
     """Write the ONNX model atomically; with `verify`, compare it with torch first and refuse a mismatch."""
-    import onnx
-
     if candidates < 1:
         raise ExportError(f"candidates must be >= 1, got {candidates}")
     agent, payload = agent_from_checkpoint(checkpoint)
@@ -298,10 +292,6 @@ def stamp_observation_bounds(model: str | Path) -> dict:
     """Write the observation bounds of the model's own training data into an exported model's metadata
     (atomically), for models exported before the bounds existed. The dataset named in the metadata
     must have the sha256 the metadata records. Stale keys that named a file (checkpoint_path) go."""
-    import onnx
-
-    from dmgdp_core.data import DatasetError, load_dataset
-
     path = Path(model)
     try:
         proto = onnx.load(str(path))
@@ -327,8 +317,6 @@ def stamp_observation_bounds(model: str | Path) -> dict:
 
 
 def verify_model(model_bytes: bytes, agent, normalizer, info, candidates: int, samples: int) -> float:
-    import onnxruntime as ort
-
     rng = np.random.default_rng(0)
     obs_dim, act_dim, n = agent.obs_dim, agent.act_dim, agent.actor.n_timesteps
     obs = (normalizer.obs_mean + normalizer.obs_std * rng.standard_normal((samples, obs_dim))).astype(np.float32)

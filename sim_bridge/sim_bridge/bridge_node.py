@@ -17,6 +17,7 @@ early by a signal.
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -93,7 +94,7 @@ class BridgeNode(Node):
 
     @staticmethod
     def _make_env(env_id: str, max_episode_steps: int, record_path: str, size: list[int]):
-        import gymnasium as gym
+        import gymnasium as gym  # the [sim] extra: loads MuJoCo, after the parameters were checked
 
         render = {"render_mode": "rgb_array", "width": size[0], "height": size[1]} if record_path else {}
         return gym.make(env_id, max_episode_steps=max_episode_steps or None, **render)
@@ -185,9 +186,7 @@ class BridgeNode(Node):
 
     def _write_recording(self, frames: list[np.ndarray]) -> None:
         """Atomically: a half-written video is never left under the requested name."""
-        import os
-
-        import imageio.v2 as imageio
+        import imageio.v2 as imageio  # only with record_path
 
         path = self.p["record_path"]
         root, ext = os.path.splitext(path)
