@@ -48,8 +48,8 @@ class TrainConfig:
     algo: str = "dmgdp"  # one of ALGORITHMS
     seed: int = 0
     device: str = "cpu"
-    # torch intra-op threads. 2 run one job 1.3x faster on this 2-core CPU, but two 1-thread jobs (a
-    # sweep) do 1.5x the work of one 2-thread job (README, "Training speed and bf16").
+    # torch intra-op threads: 1 by default, so that side-by-side jobs (a sweep) share the cores well;
+    # what more threads buy is measured in the README, "Training speed and bf16".
     threads: int = 1
     # fp32, or bf16: the update under torch.autocast(bfloat16), so matmuls run in bfloat16 (AMX tiles
     # on this CPU, tensor cores on a GPU) while weights, optimiser state and losses stay float32.

@@ -74,8 +74,7 @@ class GraphBuilder:
 
     def mish(self, x: str) -> str:
         """Mish as x * n / (n + 2) with n = e (e + 2), e = exp(min(x, 20)), in Exp and arithmetic, which
-        onnxruntime vectorises. Its own Mish op runs as Softplus + Tanh + Mul with a scalar Softplus:
-        measured on a 3 x 256 model, this form is 1.6x faster at K = 1 and 3x at K = 50."""
+        onnxruntime vectorises; its own Mish op runs a scalar Softplus (README, "The runtime")."""
         if not hasattr(self, "_mish_consts"):
             self._mish_consts = (self.const(np.float32(20.0), "mish_max"), self.const(np.float32(2.0), "two"))
         limit, two = self._mish_consts
