@@ -23,6 +23,7 @@ from std_msgs.msg import Float64MultiArray
 
 from export.runtime import PolicyRuntime
 
+from .dds import wait_for_peer
 from .processes import loopback_ros_env, stop_process
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -60,11 +61,8 @@ class _Driver:
             self.diagnostics = {kv.key: kv.value for kv in status.values}
 
     def wait_for_peer(self, timeout: float = 30.0) -> None:
-        deadline = time.monotonic() + timeout
-        while not (self.pub.get_subscription_count() and self.node.count_publishers("action")):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the node under test did not appear on DDS")
-            rclpy.spin_once(self.node, timeout_sec=0.05)
+        if not wait_for_peer(self.node, self.pub, "action", timeout):
+            raise RuntimeError("the node under test did not appear on DDS")
 
     def round_trips(self, observation: np.ndarray, count: int, warmup: int = 100) -> np.ndarray:
         msg = Float64MultiArray(data=[float(v) for v in observation])

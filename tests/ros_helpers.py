@@ -20,6 +20,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from dmgdp_core.dds import wait_for_peer
 from dmgdp_core.processes import loopback_ros_env, stop_process
 
 BIN = Path(sys.executable).parent
@@ -100,9 +101,8 @@ class Probe:
         self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: self.statuses.extend(m.status), 10)
 
     def connect(self, node: NodeProcess, timeout: float = 30.0) -> None:
-        ok = spin_until(self.node, lambda: self.obs_pub.get_subscription_count() > 0
-                        and self.node.count_publishers("action") > 0, timeout)
-        assert ok, f"the policy node did not appear on DDS within {timeout} s:\n{node.log()}"
+        assert wait_for_peer(self.node, self.obs_pub, "action", timeout), \
+            f"the policy node did not appear on DDS within {timeout} s:\n{node.log()}"
 
     def send(self, msg) -> None:
         if not isinstance(msg, JointState):

@@ -30,6 +30,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, String
 
+from dmgdp_core.dds import wait_for_peer
 from dmgdp_core.scores import normalized_score, reference_scores
 
 MODES = ("lockstep", "realtime")
@@ -133,12 +134,9 @@ class BridgeNode(Node):
             rclpy.spin_once(self, timeout_sec=min(remaining, 0.05))
 
     def wait_for_policy(self) -> None:
-        deadline = time.monotonic() + self.p["discovery_timeout_s"]
-        while not (self.obs_pub.get_subscription_count() and self.count_publishers(self.p["action_topic"])):
-            if time.monotonic() > deadline:
-                raise EpisodeFailed(f"no policy on {self.p['observation_topic']} -> {self.p['action_topic']} "
-                                    f"after {self.p['discovery_timeout_s']} s")
-            rclpy.spin_once(self, timeout_sec=0.05)
+        if not wait_for_peer(self, self.obs_pub, self.p["action_topic"], self.p["discovery_timeout_s"]):
+            raise EpisodeFailed(f"no policy on {self.p['observation_topic']} -> {self.p['action_topic']} "
+                                f"after {self.p['discovery_timeout_s']} s")
 
     # ------------------------------------------------------------------ episodes
     def run_episode(self, episode: int) -> dict:

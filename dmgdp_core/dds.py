@@ -1,0 +1,22 @@
+"""DDS helpers for the nodes, the tools that drive them and the tests (rclpy, no torch)."""
+
+from __future__ import annotations
+
+import time
+
+import rclpy
+
+
+def peer_connected(node, publisher, topic: str) -> bool:
+    """The other side is up: something subscribes to `publisher` and something publishes on `topic`."""
+    return publisher.get_subscription_count() > 0 and node.count_publishers(topic) > 0
+
+
+def wait_for_peer(node, publisher, topic: str, timeout_s: float) -> bool:
+    """Spin `node` until `peer_connected` (True) or `timeout_s` passes (False)."""
+    deadline = time.monotonic() + timeout_s
+    while not peer_connected(node, publisher, topic):
+        if time.monotonic() > deadline:
+            return False
+        rclpy.spin_once(node, timeout_sec=0.05)
+    return True
