@@ -1,10 +1,22 @@
-"""DDS helpers for the nodes, the tools that drive them and the tests (rclpy, no torch)."""
+"""DDS helpers and constants for the nodes, the tools that drive them and the tests (rclpy, no torch)."""
 
 from __future__ import annotations
 
 import time
 
 import rclpy
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
+WARN_EVERY_S = 5.0  # the nodes' throttle for a warning that repeats
+
+
+def keep_last_qos(reliability: str, depth: int) -> QoSProfile:
+    """The nodes' topic QoS: KEEP_LAST `depth`, `reliability` one of RELIABILITY (else a ValueError
+    naming the parameter)."""
+    if reliability not in RELIABILITY:
+        raise ValueError(f"parameter qos_reliability must be one of {list(RELIABILITY)}, got {reliability!r}")
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=RELIABILITY[reliability])
 
 
 def peer_connected(node, publisher, topic: str) -> bool:

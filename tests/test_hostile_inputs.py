@@ -172,6 +172,7 @@ BAD_PARAMETERS = [
     (dict(qos_depth=0), "qos_depth must be in [1"),
     (dict(rate_hz="fast"), "rate_hz must be a float"),
     (dict(out_of_bounds="ignore"), "out_of_bounds must be one of"),
+    (dict(qos_reliability="sometimes"), "qos_reliability must be one of"),
     (dict(observation_type="joint_state", joint_names=["a", "b", "a", "c", "d", "e", "f"],
           joint_state_fields=["position"]), "joint_names names ['a'] more than once"),
 ]

@@ -23,22 +23,20 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
+from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos
 from export.runtime import OUT_OF_BOUNDS, ModelError, ObservationError, OutOfBoundsObservation, PolicyRuntime
 
 from .observations import OBSERVATION_TYPES, JointStateReader, MalformedObservation, from_multi_array
 
 MODES = ("event", "timer")
 TIMEOUT_ACTIONS = ("zero", "hold")
-RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
 MAX_RATE_HZ = 10_000.0
 MAX_QOS_DEPTH = 1000
 MAX_PERIOD_S = 3600.0
 LATENCY_WINDOW = 1000  # inferences kept for the p50 / p99 in diagnostics
-WARN_EVERY_S = 5.0  # throttle for repeated warnings
 
 # name: (default, type, description). Only model_path and model_sha256 may change while the node runs.
 PARAMETERS = {
@@ -135,8 +133,7 @@ class PolicyNode(Node):
         self._last_ood: float | None = None
         self._outside_bounds = False
 
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=qos_depth,
-                         reliability=RELIABILITY[_choice("qos_reliability", p["qos_reliability"], RELIABILITY)])
+        qos = keep_last_qos(p["qos_reliability"], qos_depth)
         self.action_pub = self.create_publisher(Float64MultiArray, p["action_topic"], qos)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray

@@ -26,16 +26,13 @@ from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, String
 
-from dmgdp_core.dds import wait_for_peer
+from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos, wait_for_peer
 from dmgdp_core.scores import normalized_score, reference_scores
 
 MODES = ("lockstep", "realtime")
-RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
-WARN_EVERY_S = 5.0
 
 PARAMETERS = {
     "env_id": ("Hopper-v5", "Gymnasium environment id (any MuJoCo env: Hopper-v5, HalfCheetah-v5, ...)"),
@@ -70,8 +67,6 @@ class BridgeNode(Node):
              for name, (default, text) in PARAMETERS.items()}
         if p["mode"] not in MODES:
             raise ValueError(f"parameter mode must be one of {list(MODES)}, got {p['mode']!r}")
-        if p["qos_reliability"] not in RELIABILITY:
-            raise ValueError(f"parameter qos_reliability must be one of {list(RELIABILITY)}")
         self.p = p
         self.env = self._make_env(p["env_id"], p["max_episode_steps"], p["record_path"], list(p["record_size"]))
         self.act_dim = int(np.prod(self.env.action_space.shape))
@@ -79,8 +74,7 @@ class BridgeNode(Node):
         ref = list(p["ref_scores"])
         self.ref = tuple(ref) if len(ref) == 2 else reference_scores(p["env_id"])
 
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(p["qos_depth"]),
-                         reliability=RELIABILITY[p["qos_reliability"]])
+        qos = keep_last_qos(p["qos_reliability"], p["qos_depth"])
         self.obs_pub = self.create_publisher(Float64MultiArray, p["observation_topic"], qos)
         self.create_subscription(Float64MultiArray, p["action_topic"], self._on_action, qos)
         self.summary_pub = self.create_publisher(String, p["summary_topic"], 10)
