@@ -198,9 +198,11 @@ def _sweep(args: argparse.Namespace) -> int:
     config = SweepConfig.load(args.config)
     out = args.out or f"runs/sweeps/{config.name}"
     print(f"sweep {config.name}: {len(config.trials())} trials into {out}"
-          + (f" on {args.address}" if args.address else " on a local Ray"))
+          + (" one after another, without Ray" if args.sequential else f" on {args.address}" if args.address
+             else " on a local Ray"))
     try:
-        result = run_sweep(config, out, args.address, args.resume, command=" ".join(["dmgdp", *sys.argv[1:]]))
+        result = run_sweep(config, out, args.address, args.resume, command=" ".join(["dmgdp", *sys.argv[1:]]),
+                           sequential=args.sequential)
     except DatasetError as exc:
         print(f"dmgdp sweep: {exc}", file=sys.stderr)
         return 2
@@ -312,6 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help=f"sweep YAML, or a shipped name: {', '.join(shipped_sweeps())}")
     p.add_argument("--address", help="Ray cluster: auto, or ray://host:port (default: start a local Ray)")
     p.add_argument("--resume", action="store_true", help="continue a sweep whose driver was stopped or killed")
+    p.add_argument("--sequential", action="store_true",
+                   help="run the trials one after another in this process, without Ray (finished ones are skipped)")
     p.add_argument("--sweep-dir", "--out", dest="out", action=_renamed("--out"),
                    help="sweep folder (default: runs/sweeps/NAME)")
     p.set_defaults(func=_sweep)

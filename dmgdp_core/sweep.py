@@ -195,14 +195,35 @@ def record_session(sweep_dir: Path, session: dict[str, Any]) -> None:
 
 
 def run_sweep(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | None = None,
-              resume: bool = False, command: str | None = None) -> dict:
+              resume: bool = False, command: str | None = None, sequential: bool = False) -> dict:
     started, clock = datetime.datetime.now(datetime.timezone.utc), time.monotonic()
-    result = _run_tuner(config, sweep_dir, address, resume)
+    result = _run_sequential(config, sweep_dir) if sequential else _run_tuner(config, sweep_dir, address, resume)
     record_session(Path(result["sweep_dir"]), {
         "command": command, "started": started.isoformat(timespec="seconds"),
-        "wall_s": round(time.monotonic() - clock, 1), "address": address or "local", "resume": resume,
+        "wall_s": round(time.monotonic() - clock, 1),
+        "address": "sequential, no Ray" if sequential else address or "local", "resume": resume,
         "machine": machine_description(), **{k: result[k] for k in ("trials", "failed", "restored")}})
     return result
+
+
+def _run_sequential(config: SweepConfig, sweep_dir: str | os.PathLike) -> dict:
+    """The trials one after another in this process, without Ray (beside a running sweep, or where
+    Ray is not wanted). Same run folders; a finished trial is skipped, a stopped one resumes."""
+    check_datasets(config)
+    sweep_dir = Path(sweep_dir).resolve()
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    (sweep_dir / "sweep.json").write_text(json.dumps(config.__dict__, indent=2))
+    failed = []
+    for point in config.trials():
+        done = sweep_dir / "runs" / trial_name(point) / "result.json"
+        if done.exists() and json.loads(done.read_text()).get("done"):
+            continue
+        try:
+            train_trial(point, str(sweep_dir), config.steps, config.set)
+        except Exception as exc:  # one failed trial does not stop the others; the count says it failed
+            failed.append(f"{trial_name(point)}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+    return {"sweep_dir": str(sweep_dir), "trials": len(config.trials()), "failed": len(failed), "errors": failed,
+            "restored": False}
 
 
 def _run_tuner(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | None, resume: bool) -> dict:
