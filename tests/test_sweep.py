@@ -94,3 +94,20 @@ def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_ro
     assert "## How this was made" in table and f"dmgdp sweep {config} --sweep-dir {out} --resume" in table
     assert all(os.path.getsize(p) > 0 for p in report["plots"])
     assert any("diagnostics_test_hopper_random-v0.png" in p for p in report["plots"]), report["plots"]
+
+
+def test_a_sequential_sweep_runs_without_ray_and_skips_finished_trials(datasets_root, tmp_path):
+    config = tmp_path / "tiny.yaml"
+    config.write_text(yaml.safe_dump({**TINY, "algos": [], "variants": {"dql-lam2": {"algo": "dql", "lam": 2.0}}}))
+    out = tmp_path / "sweep"
+    first = json.loads(run_cli("sweep", str(config), "--sweep-dir", str(out), "--sequential",
+                               env_root=datasets_root).stdout.strip().splitlines()[-1])
+    assert first == {**first, "trials": 1, "failed": 0}
+    run = out / "runs" / "test-hopper-random-v0__dql-lam2__seed0"
+    assert json.loads((run / "config.json").read_text())["lam"] == 2.0
+    assert json.loads((run / "result.json").read_text())["done"]
+    stamp = (run / "metrics.csv").stat().st_mtime
+    run_cli("sweep", str(config), "--sweep-dir", str(out), "--sequential", env_root=datasets_root)
+    assert (run / "metrics.csv").stat().st_mtime == stamp  # finished: not run again
+    sessions = [json.loads(line) for line in (out / "sessions.jsonl").read_text().splitlines()]
+    assert [s["address"] for s in sessions] == ["sequential, no Ray"] * 2
