@@ -14,6 +14,8 @@ Only numpy and onnxruntime do the work here (through `export.runtime`): never to
 from __future__ import annotations
 
 import os
+import signal
+import threading
 import time
 from collections import Counter, deque
 
@@ -21,8 +23,9 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
@@ -304,27 +307,37 @@ class PolicyNode(Node):
         self.action_pub.publish(Float64MultiArray(data=action.tolist()))
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+SPIN_PERIOD_S = 0.1  # the longest a stop request waits for the executor to look at it
+
+
 def main(args=None) -> int:
-    rclpy.init(args=args)
+    # The node handles SIGINT and SIGTERM itself: rclpy's own handler shuts the context down from
+    # another thread, which races a callback that is publishing (an RCLError, or under load a stop
+    # that never completes). Here a signal only asks the loop below to end; the node is then
+    # destroyed and the context shut down on this thread, between callbacks.
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in STOP_SIGNALS}
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
+        if stop.is_set():
+            return 0
         try:
             node = PolicyNode()
         except (ModelError, ValueError) as exc:
             rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {exc}")
             return 1
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass  # SIGINT / SIGTERM, also while starting: a clean stop
-    except Exception:
-        # A signal shuts the context down while a callback may be publishing (RCLError: "publisher's
-        # context is invalid"): that is the same clean stop. With the context alive it is a real error.
-        if rclpy.ok():
-            raise
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 
