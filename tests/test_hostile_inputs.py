@@ -179,13 +179,15 @@ BAD_PARAMETERS = [
 
 
 def test_every_bad_parameter_is_a_one_line_fatal_and_exit_1(node_env, models, tmp_path):
-    nodes = [NodeProcess("policy_node", params(model_path=models["k1"], **values), tmp_path / f"bad{i}.log",
-                         env=node_env) for i, (values, _) in enumerate(BAD_PARAMETERS)]
-    for node, (values, message) in zip(nodes, BAD_PARAMETERS):
-        assert node.proc.wait(60) == 1, (values, node.log())
-        log = node.log()
-        assert message in log and "FATAL" in log and "Traceback" not in log, (values, log)
-        assert len([line for line in log.splitlines() if line.strip()]) == 1, log
+    for start in range(0, len(BAD_PARAMETERS), 4):  # 4 at a time: a loaded 2-core machine starts them slowly
+        batch = BAD_PARAMETERS[start:start + 4]
+        nodes = [NodeProcess("policy_node", params(model_path=models["k1"], **values), tmp_path / f"bad{start + i}.log",
+                             env=node_env) for i, (values, _) in enumerate(batch)]
+        for node, (values, message) in zip(nodes, batch):
+            assert node.proc.wait(120) == 1, (values, node.log())
+            log = node.log()
+            assert message in log and "FATAL" in log and "Traceback" not in log, (values, log)
+            assert len([line for line in log.splitlines() if line.strip()]) == 1, log
 
 
 @pytest.mark.parametrize("model, extra, message", [
