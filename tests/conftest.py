@@ -16,6 +16,16 @@ from tests.ros_helpers import ROS_ENV, NodeProcess, Probe, params, ros_environme
 torch.set_num_threads(1)
 
 
+@pytest.fixture(autouse=True)
+def no_orphans():
+    """A node a test started and did not stop (an assertion failed first) is stopped here."""
+    yield
+    while NodeProcess.started:
+        node = NodeProcess.started.pop()
+        if node.alive():
+            node.stop(timeout=5.0)
+
+
 @pytest.fixture(scope="session")
 def datasets_root(tmp_path_factory) -> Path:
     """A MINARI_DATASETS_PATH holding test/hopper/random-v0: random Hopper-v5 episodes (time limit 50),

@@ -45,10 +45,14 @@ def torch_blocker(folder: Path) -> Path:
 
 
 class NodeProcess:
-    """A console-script node started as its own process; its log goes to a file for the failure message."""
+    """A console-script node started as its own process; its log goes to a file for the failure message.
+    Every one started is stopped after its test, whatever the test did (conftest's `no_orphans`)."""
+
+    started: list["NodeProcess"] = []
 
     def __init__(self, executable: str, ros_args: list[str], log: Path, env: dict | None = None,
                  args: list[str] | None = None):
+        NodeProcess.started.append(self)
         self.log_path = log
         self._log = open(log, "w")
         command = [str(BIN / executable), *(args or [])]

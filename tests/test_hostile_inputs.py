@@ -183,11 +183,15 @@ def test_every_bad_parameter_is_a_one_line_fatal_and_exit_1(node_env, models, tm
         batch = BAD_PARAMETERS[start:start + 4]
         nodes = [NodeProcess("policy_node", params(model_path=models["k1"], **values), tmp_path / f"bad{start + i}.log",
                              env=node_env) for i, (values, _) in enumerate(batch)]
-        for node, (values, message) in zip(nodes, batch):
-            assert node.proc.wait(120) == 1, (values, node.log())
-            log = node.log()
-            assert message in log and "FATAL" in log and "Traceback" not in log, (values, log)
-            assert len([line for line in log.splitlines() if line.strip()]) == 1, log
+        try:
+            for node, (values, message) in zip(nodes, batch):
+                assert node.proc.wait(120) == 1, (values, node.log())
+                log = node.log()
+                assert message in log and "FATAL" in log and "Traceback" not in log, (values, log)
+                assert len([line for line in log.splitlines() if line.strip()]) == 1, log
+        finally:
+            for node in nodes:  # a node that did not exit must not outlive the test
+                node.stop(timeout=5.0)
 
 
 @pytest.mark.parametrize("model, extra, message", [

@@ -110,6 +110,16 @@ def _in_range(name: str, value, low, high, open_low: bool = False):
 class PolicyNode(Node):
     def __init__(self):
         super().__init__("policy_node")
+        try:
+            self._set_up()
+        except BaseException:
+            # Destroy the half-built node now, before main shuts the context down: left to the garbage
+            # collector, its DDS participant outlived the context, and one such process spun at full
+            # CPU instead of exiting.
+            self.destroy_node()
+            raise
+
+    def _set_up(self) -> None:
         p = self._declare_parameters()
         self.mode = _choice("mode", p["mode"], MODES)
         self.on_timeout = _choice("on_timeout", p["on_timeout"], TIMEOUT_ACTIONS)
