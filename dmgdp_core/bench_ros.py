@@ -51,8 +51,8 @@ class _Driver:
         self.node = rclpy.create_node(f"bench_driver_{os.getpid()}")
         self.pub = self.node.create_publisher(Float64MultiArray, "observation", QOS)
         self.arrivals: list[float] = []
-        self.node.create_subscription(Float64MultiArray, "action",
-                                      lambda _: self.arrivals.append(time.perf_counter()), QOS)
+        self.action_sub = self.node.create_subscription(Float64MultiArray, "action",
+                                                        lambda _: self.arrivals.append(time.perf_counter()), QOS)
         self.diagnostics: dict[str, str] = {}  # the policy node's latest status values
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
 
@@ -61,7 +61,7 @@ class _Driver:
             self.diagnostics = {kv.key: kv.value for kv in status.values}
 
     def wait_for_peer(self, timeout: float = 30.0) -> None:
-        if not wait_for_peer(self.node, self.pub, "action", timeout):
+        if not wait_for_peer(self.node, self.pub, self.action_sub, timeout):
             raise RuntimeError("the node under test did not appear on DDS")
 
     def round_trips(self, observation: np.ndarray, count: int, warmup: int = 100) -> np.ndarray:

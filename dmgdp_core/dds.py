@@ -19,15 +19,17 @@ def keep_last_qos(reliability: str, depth: int) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=RELIABILITY[reliability])
 
 
-def peer_connected(node, publisher, topic: str) -> bool:
-    """The other side is up: something subscribes to `publisher` and something publishes on `topic`."""
-    return publisher.get_subscription_count() > 0 and node.count_publishers(topic) > 0
+def peer_connected(publisher, subscription) -> bool:
+    """Both directions matched: a peer's subscription to `publisher`, and a peer's publisher to
+    `subscription`. (A publisher that exists in the graph but has not matched yet drops what it
+    sends first: the graph count alone is not enough.)"""
+    return publisher.get_subscription_count() > 0 and subscription.get_publisher_count() > 0
 
 
-def wait_for_peer(node, publisher, topic: str, timeout_s: float) -> bool:
+def wait_for_peer(node, publisher, subscription, timeout_s: float) -> bool:
     """Spin `node` until `peer_connected` (True) or `timeout_s` passes (False)."""
     deadline = time.monotonic() + timeout_s
-    while not peer_connected(node, publisher, topic):
+    while not peer_connected(publisher, subscription):
         if time.monotonic() > deadline:
             return False
         rclpy.spin_once(node, timeout_sec=0.05)

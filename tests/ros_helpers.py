@@ -100,12 +100,13 @@ class Probe:
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.obs_pub = self.node.create_publisher(JointState if joint_state else Float64MultiArray, "observation", qos)
         self.actions: list[np.ndarray] = []
-        self.node.create_subscription(Float64MultiArray, "action", lambda m: self.actions.append(np.array(m.data)), qos)
+        self.action_sub = self.node.create_subscription(Float64MultiArray, "action",
+                                                        lambda m: self.actions.append(np.array(m.data)), qos)
         self.statuses: list[DiagnosticStatus] = []
         self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: self.statuses.extend(m.status), 10)
 
     def connect(self, node: NodeProcess, timeout: float = 30.0) -> None:
-        assert wait_for_peer(self.node, self.obs_pub, "action", timeout), \
+        assert wait_for_peer(self.node, self.obs_pub, self.action_sub, timeout), \
             f"the policy node did not appear on DDS within {timeout} s:\n{node.log()}"
 
     def send(self, msg) -> None:

@@ -76,7 +76,7 @@ class BridgeNode(Node):
 
         qos = keep_last_qos(p["qos_reliability"], p["qos_depth"])
         self.obs_pub = self.create_publisher(Float64MultiArray, p["observation_topic"], qos)
-        self.create_subscription(Float64MultiArray, p["action_topic"], self._on_action, qos)
+        self.action_sub = self.create_subscription(Float64MultiArray, p["action_topic"], self._on_action, qos)
         self.summary_pub = self.create_publisher(String, p["summary_topic"], 10)
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
         self.summary_file = open(p["summary_path"], "a") if p["summary_path"] else None
@@ -128,7 +128,7 @@ class BridgeNode(Node):
             rclpy.spin_once(self, timeout_sec=min(remaining, 0.05))
 
     def wait_for_policy(self) -> None:
-        if not wait_for_peer(self, self.obs_pub, self.p["action_topic"], self.p["discovery_timeout_s"]):
+        if not wait_for_peer(self, self.obs_pub, self.action_sub, self.p["discovery_timeout_s"]):
             raise EpisodeFailed(f"no policy on {self.p['observation_topic']} -> {self.p['action_topic']} "
                                 f"after {self.p['discovery_timeout_s']} s")
 
