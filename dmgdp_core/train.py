@@ -92,6 +92,9 @@ class Trainer:
         cfg = self.config
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        if self.start_step == 0:  # rows of an attempt killed before its first checkpoint are stale
+            self._truncate_csv(self.out_dir / "metrics.csv", 0)
+            self._truncate_csv(self.out_dir / "eval.csv", 0)
         from torch.utils.tensorboard import SummaryWriter  # loads tensorboard: only when a run starts
 
         writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.start_step or None)

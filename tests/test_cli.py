@@ -174,3 +174,14 @@ def test_renamed_flags_keep_their_old_names_with_a_warning(capsys):
     assert capsys.readouterr().err == ""  # the new names are quiet
     eval_args, export_args = parser.parse_args(["eval", "m.onnx"]), parser.parse_args(["export", "c.pt", "--out", "m"])
     assert eval_args.candidates == export_args.candidates == 50 and eval_args.seed == 0
+
+
+def test_a_restart_without_a_checkpoint_drops_the_killed_attempts_rows(tmp_path):
+    from tests.helpers import train_tiny
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.csv").write_text("step,losses/critic_loss\n10,99.0\n")  # logged, then killed before a checkpoint
+    train_tiny(out)
+    assert [int(r["step"]) for r in read_rows(out / "metrics.csv")] == [10, 20, 30]
+    assert float(read_rows(out / "metrics.csv")[0]["losses/critic_loss"]) != 99.0
