@@ -319,6 +319,7 @@ class PolicyNode(Node):
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_PERIOD_S = 0.1  # the longest a stop request waits for the executor to look at it
+SHUTDOWN_GRACE_S = 5.0  # after a stop, the process exits within this even if DDS teardown hangs
 
 
 def main(args=None) -> int:
@@ -343,9 +344,14 @@ def main(args=None) -> int:
         while not stop.is_set():
             executor.spin_once(timeout_sec=SPIN_PERIOD_S)
     finally:
+        # DDS teardown has been seen to hang (a spinning participant): a stop must still end the process.
+        guard = threading.Timer(SHUTDOWN_GRACE_S, os._exit, args=(0,))
+        guard.daemon = True
+        guard.start()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        guard.cancel()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0
