@@ -66,19 +66,17 @@ class Agent(nn.Module):
 
         # pi(s) and pi(s') are sampled once: the discriminator step uses them detached, the actor step
         # with their graph. Sharing is exact: the actor's parameters do not change in between.
+        # EDP's actor takes its actions from the BC pass instead, so the chain needs no graph.
         fake = fake_next = None
         if spec.use_discriminator:
-            with torch.set_grad_enabled(update_actor):
-                # One chain over [s; s'] (rows are independent, so this equals two chains of B).
-                fake, fake_next = self.actor.sample(torch.cat([batch.obs, batch.next_obs])).chunk(2)
+            with torch.set_grad_enabled(update_actor and cfg.actor_update == "chain"):
+                fake, fake_next = self._sample_pairs(batch)
             metrics.update(self._update_discriminator(batch, fake.detach(), fake_next.detach()))
 
         critic_metrics, q_data = self._update_critic(batch)
         metrics.update(critic_metrics)
 
         if update_actor:
-            if fake is None:
-                fake = self.actor.sample(batch.obs)
             metrics.update(self._update_actor(batch, fake, fake_next, q_data))
 
         self._update_targets()
@@ -88,6 +86,10 @@ class Agent(nn.Module):
         return metrics
 
     # ------------------------------------------------------------------ stages
+    def _sample_pairs(self, b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """pi(s), pi(s') by one chain over [s; s'] (rows are independent: the same as two chains of B)."""
+        return self.actor.sample(torch.cat([b.obs, b.next_obs])).chunk(2)
+
     def _update_discriminator(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor) -> dict[str, torch.Tensor]:
         """Eq. 18 on stacked neighbour pairs: real (s, a, s', a'), fake (s, pi(s), s', pi(s')), `disc_steps`
         times on this batch (a fresh gradient-penalty interpolation each time)."""
@@ -129,12 +131,22 @@ class Agent(nn.Module):
         self.critic_opt.step()
         return metrics, q1.detach()
 
-    def actor_objective(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor | None,
+    def actor_objective(self, b: Batch, fake: torch.Tensor | None, fake_next: torch.Tensor | None,
                         q_data: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
         """Eq. 17, to minimise: -alpha Q(s, pi(s)) - S_D + lambda * [D(s, pi(s)) / D(s, a)] * L_d.
+        fake, fake_next: pi(s), pi(s') with their graph through the chain, or None to sample them here.
         Returns (loss, its terms, the confidence weight per sample)."""
         cfg, spec = self.config, self.config.spec
-        bc = self.actor.bc_loss(b.obs, b.act)
+        if cfg.actor_update == "edp":  # EDP: pi(s) is a^0 predicted from the noised data action (same pass as L_d)
+            bc, fake = self.actor.bc_loss_and_estimate(b.obs, b.act)
+            if spec.use_discriminator:
+                fake_next = self.actor.bc_loss_and_estimate(b.next_obs, b.next_act)[1]
+        else:
+            if fake is None and spec.use_discriminator:
+                fake, fake_next = self._sample_pairs(b)
+            elif fake is None:
+                fake = self.actor.sample(b.obs)
+            bc = self.actor.bc_loss(b.obs, b.act)
         weight = torch.ones_like(bc)
         score = None
         if spec.use_discriminator:
@@ -157,9 +169,11 @@ class Agent(nn.Module):
         terms["bc_unweighted"] = bc.mean()
         return loss, terms, weight
 
-    def _update_actor(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor | None,
+    def _update_actor(self, b: Batch, fake: torch.Tensor | None, fake_next: torch.Tensor | None,
                       q_data: torch.Tensor) -> dict[str, torch.Tensor]:
         cfg = self.config
+        if cfg.actor_update == "edp":
+            fake = fake_next = None  # the chain's samples served D; the actor's come from its BC pass
         loss, terms, weight = self.actor_objective(b, fake, fake_next, q_data)
         # Gradients for the actor only: the critic's and D's weight gradients of this loss are never used.
         params = list(self.actor.parameters())
@@ -167,7 +181,7 @@ class Agent(nn.Module):
             p.grad = g
         metrics = {"losses/actor_loss": loss.detach(), "losses/bc_loss_unweighted": terms.pop("bc_unweighted").detach(),
                    "disc/confidence": weight.mean()}
-        if self.config.spec.use_confidence:
+        if cfg.spec.use_confidence:
             p10, p50, p90 = torch.quantile(weight.float(), weight.new_tensor([0.1, 0.5, 0.9], dtype=torch.float32))
             metrics.update({"disc/confidence_p10": p10, "disc/confidence_p50": p50, "disc/confidence_p90": p90})
         metrics.update({f"losses/{k}": v.detach() for k, v in terms.items()})
@@ -179,12 +193,10 @@ class Agent(nn.Module):
     def actor_term_grad_norms(self, b: Batch) -> dict[str, float]:
         """The actor-gradient norm of each term of Eq. 17 on its own (alpha Q, S_D, weighted BC), as the
         term enters the loss (with lambda and the S_D weight). A diagnostic: no parameter changes."""
-        cfg, spec = self.config, self.config.spec
+        cfg = self.config
         with torch.no_grad():
             q_data = self.critic.q1_value(b.obs, b.act)
-        fake = self.actor.sample(b.obs)
-        fake_next = self.actor.sample(b.next_obs) if spec.use_discriminator else None
-        _, terms, _ = self.actor_objective(b, fake, fake_next, q_data)
+        _, terms, _ = self.actor_objective(b, None, None, q_data)
         parts = {"bc": cfg.lam * terms["bc_loss"]}
         if "q_loss" in terms:
             parts["q"] = terms["q_loss"]

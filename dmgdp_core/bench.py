@@ -24,36 +24,44 @@ def synthetic_transitions(obs_dim: int, act_dim: int, size: int = 100_000, episo
                        np.roll(act, -1, 0), np.zeros(size, bool), ~has_next, has_next)
 
 
+def bench_settings(precisions: tuple[str, ...] = ("fp32",), actor_updates: tuple[str, ...] = ("chain",)) -> dict[str, dict]:
+    """Each precision x actor update as a named setting: "fp32", "bf16", "fp32+edp", "bf16+edp"."""
+    return {precision + ("" if update == "chain" else f"+{update}"): {"precision": precision, "actor_update": update}
+            for update in actor_updates for precision in precisions}
+
+
 def bench_train_step(algo: str, obs_dim: int, act_dim: int, batch: int, steps: int = 200, warmup: int = 20,
-                     device: str = "cpu", threads: int = 1, precisions: tuple[str, ...] = ("fp32",),
+                     device: str = "cpu", threads: int = 1, settings: dict[str, dict] | None = None,
                      rounds: int = 5, profile: bool = False, **overrides) -> dict:
-    """Gradient steps/s of each precision. The precisions take turns in `rounds` rounds of
-    steps / rounds steps each and the median round counts, so that a load change on a shared machine
-    hits all of them alike and their ratio is meaningful."""
+    """Gradient steps/s of each setting (TrainConfig overrides by name, `bench_settings`). The settings
+    take turns in `rounds` rounds of steps / rounds steps each and the median round counts, so that a
+    load change on a shared machine hits all of them alike and their ratio is meaningful."""
+    settings = settings or bench_settings()
     torch.set_num_threads(threads)
     transitions = synthetic_transitions(obs_dim, act_dim)
     buffer = ReplayBuffer(transitions, Normalizer.fit(transitions.observations), device)
     gen = torch.Generator(device=device).manual_seed(0)
     agents = {}
-    for precision in precisions:
+    for name, setting in settings.items():
         torch.manual_seed(0)
         config = TrainConfig(algo=algo, batch_size=batch, device=device, threads=threads,
-                             steps=steps + warmup, precision=precision, **overrides)
-        agents[precision] = Agent(config, obs_dim, act_dim).to(device)
-        _timed_steps(agents[precision], buffer, batch, gen, warmup, device)
+                             steps=steps + warmup, **{**overrides, **setting})
+        agents[name] = Agent(config, obs_dim, act_dim).to(device)
+        _timed_steps(agents[name], buffer, batch, gen, warmup, device)
     per_round = max(1, steps // rounds)
-    rates: dict[str, list[float]] = {p: [] for p in precisions}
+    rates: dict[str, list[float]] = {name: [] for name in settings}
     for _ in range(rounds):
-        for precision, agent in agents.items():
-            rates[precision].append(per_round / _timed_steps(agent, buffer, batch, gen, per_round, device))
+        for name, agent in agents.items():
+            rates[name].append(per_round / _timed_steps(agent, buffer, batch, gen, per_round, device))
     result = {"algo": algo, "obs_dim": obs_dim, "act_dim": act_dim, "batch": batch, "device": device,
-              "threads": threads, "steps": per_round * rounds, "rounds": rounds,
-              "steps_per_s": {p: float(np.median(r)) for p, r in rates.items()},
+              "threads": threads, "steps": per_round * rounds, "rounds": rounds, "settings": settings,
+              "policy_delay": next(iter(agents.values())).config.policy_delay,
+              "steps_per_s": {name: float(np.median(r)) for name, r in rates.items()},
               "rounds_steps_per_s": rates}
     if profile:
-        result["profile"] = {p: profile_train_step(agent, buffer, batch, gen) for p, agent in agents.items()}
-    if "fp32" in precisions:
-        result["speedup_vs_fp32"] = {p: result["steps_per_s"][p] / result["steps_per_s"]["fp32"] for p in precisions}
+        result["profile"] = {name: profile_train_step(agent, buffer, batch, gen) for name, agent in agents.items()}
+    if "fp32" in settings:
+        result["speedup_vs_fp32"] = {name: result["steps_per_s"][name] / result["steps_per_s"]["fp32"] for name in settings}
     return result
 
 
@@ -138,17 +146,17 @@ def _sync(device: str) -> None:
 
 
 def print_bench(result: dict) -> None:
-    for precision, rate in result["steps_per_s"].items():
-        speedup = result.get("speedup_vs_fp32", {}).get(precision)
-        print(f"{result['algo']} {precision}: {rate:.1f} gradient steps/s"
-              + (f" ({speedup:.2f}x fp32)" if speedup is not None and precision != "fp32" else "")
+    for name, rate in result["steps_per_s"].items():
+        speedup = result.get("speedup_vs_fp32", {}).get(name)
+        print(f"{result['algo']} {name}: {rate:.1f} gradient steps/s"
+              + (f" ({speedup:.2f}x fp32)" if speedup is not None and name != "fp32" else "")
               + f" (batch {result['batch']}, obs {result['obs_dim']}, act {result['act_dim']}, "
-              f"{result['threads']} thread(s), {result['device']}, median of {result['rounds']} rounds, "
-              f"{result['steps']} timed steps)")
-    for precision, prof in result.get("profile", {}).items():
-        print(f"{precision} profile, {prof['ms_per_step']:.1f} ms of op time per step (profiler on): "
+              f"policy delay {result['policy_delay']}, {result['threads']} thread(s), {result['device']}, "
+              f"median of {result['rounds']} rounds, {result['steps']} timed steps)")
+    for name, prof in result.get("profile", {}).items():
+        print(f"{name} profile, {prof['ms_per_step']:.1f} ms of op time per step (profiler on): "
               + ", ".join(f"{name} {ms:.1f} ms ({ms / prof['ms_per_step']:.0%})" for name, ms in prof["groups_ms"].items()))
         print("  top ops: " + ", ".join(f"{op} {ms:.2f} ms" for op, ms in prof["top_ops_ms"].items()))
         print(f"  matmuls: {prof['matmul_gflop_per_step']:.2f} GFLOP per step; at the {prof['matmul_peak_gflops']:.0f} GFLOP/s "
-              f"of one {precision} 256^3 matmul here they alone allow at most {prof['matmul_bound_steps_per_s']:.0f} steps/s")
+              f"of one {result['settings'][name]['precision']} 256^3 matmul here they alone allow at most {prof['matmul_bound_steps_per_s']:.0f} steps/s")
     print(json.dumps(result))

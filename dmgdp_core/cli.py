@@ -10,7 +10,7 @@ import argparse
 import json
 import sys
 
-from .config import ALGORITHMS, PRECISIONS
+from .config import ACTOR_UPDATES, ALGORITHMS, PRECISIONS
 
 # Each command imports what it needs inside its function: the CLI itself loads no torch, Gymnasium,
 # ROS or Ray, so a robot install (no torch) runs the serving commands and `--help` is instant.
@@ -120,12 +120,14 @@ def _upgrade_checkpoint(args: argparse.Namespace) -> int:
 
 
 def _bench_train_step(args: argparse.Namespace) -> int:
-    from .bench import bench_train_step, print_bench
+    from .bench import bench_settings, bench_train_step, print_bench
 
     precisions = PRECISIONS if args.precision == "both" else (args.precision,)
+    updates = ACTOR_UPDATES if args.actor_update == "both" else (args.actor_update,)
+    overrides = {} if args.policy_delay is None else {"policy_delay": args.policy_delay}
     print_bench(bench_train_step(args.algo, args.obs_dim, args.act_dim, args.batch, args.steps,
-                                 device=args.device, threads=args.threads, precisions=precisions,
-                                 profile=args.profile))
+                                 device=args.device, threads=args.threads,
+                                 settings=bench_settings(precisions, updates), profile=args.profile, **overrides))
     return 0
 
 
@@ -340,6 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--precision", default="both", choices=[*PRECISIONS, "both"],
                    help="both: fp32 and bf16 autocast in alternating rounds of one run (default)")
+    p.add_argument("--actor-update", default="chain", choices=[*ACTOR_UPDATES, "both"],
+                   help="chain (default), edp (one-step action estimate), or both, crossed with --precision")
+    p.add_argument("--policy-delay", type=int, default=None, help="override TrainConfig.policy_delay")
     p.add_argument("--profile", action="store_true", help="also print where a step's time goes, by op group")
     p.set_defaults(func=_bench_train_step)
     p = bsub.add_parser("inference", help="per-action latency of an exported model vs torch eager")

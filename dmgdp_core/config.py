@@ -37,6 +37,7 @@ PRECISIONS = ("fp32", "bf16")
 SAMPLERS = ("literal", "posterior")  # the reverse step of schedule.VPSchedule
 CONFIDENCE_FORMS = ("sample", "batch")
 Q_TERMS = ("paper", "diffusion_ql")
+ACTOR_UPDATES = ("chain", "edp")
 
 
 @dataclass
@@ -84,6 +85,12 @@ class TrainConfig:
     # The Q term of Eq. 17: "paper", -Q_1(s, pi(s)) / E|Q_1(s, a)| (alpha over the data's pairs, as
     # TD3+BC); "diffusion_ql", the official code's -Q_i(s, pi(s)) / E|Q_j(s, pi(s))|, i random, j the other
     q_term: str = "paper"
+    # How pi(s) enters the actor's Q (and S_D) terms: "chain" back-propagates through the whole
+    # N-step reverse chain (Diffusion-QL, the paper); "edp" is the action approximation of EDP (Kang
+    # et al. 2023): a^0 predicted in one denoiser pass from the data action noised to a^i, the same
+    # pass as the BC loss. The discriminator still trains on chain samples, and evaluation and the
+    # exported model always sample the full chain.
+    actor_update: str = "chain"
     max_q_backup: bool = False  # antmaze: target from the max over `backup_samples` actions
     backup_samples: int = 10
     reward_scale: float = 1.0  # r <- (r + reward_shift) * reward_scale (antmaze: shift -0.5, scale 4)
@@ -137,6 +144,10 @@ class TrainConfig:
                              f"{self.confidence_min=}, {self.confidence_max=}")
         if self.q_term not in Q_TERMS:
             raise ValueError(f"unknown q_term {self.q_term!r}; choose one of {Q_TERMS}")
+        if self.actor_update not in ACTOR_UPDATES:
+            raise ValueError(f"unknown actor_update {self.actor_update!r}; choose one of {ACTOR_UPDATES}")
+        if self.actor_update == "edp" and self.spec.policy != "diffusion":
+            raise ValueError(f"actor_update 'edp' needs a diffusion policy; {self.algo!r} has a {self.spec.policy!r} policy")
         if self.confidence not in CONFIDENCE_FORMS:
             raise ValueError(f"unknown confidence {self.confidence!r}; choose one of {CONFIDENCE_FORMS}")
         self.disc_hidden = tuple(int(w) for w in self.disc_hidden)

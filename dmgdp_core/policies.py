@@ -50,12 +50,18 @@ class DiffusionPolicy(nn.Module):
 
     def bc_loss(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Eq. 3 per sample: || eps - eps_theta(a^i, s, i) ||^2 (mean over action dims), i ~ U{1..N}. -> [B]"""
+        return self.bc_loss_and_estimate(state, action)[0]
+
+    def bc_loss_and_estimate(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eq. 3's per-sample loss [B], and from the same denoiser pass EDP's one-step action estimate
+        a^0 = (a^i - sqrt(1 - abar_i) eps_theta(a^i, s, i)) / sqrt(abar_i), clipped to the box [B, A]."""
         i = torch.randint(1, self.n_timesteps + 1, (state.shape[0],), device=state.device)
         eps = torch.randn_like(action)
         a_i = self.schedule.q_sample(action, i, eps)
         time_terms = self.denoiser.time_terms(torch.arange(1, self.n_timesteps + 1, device=state.device))
         cond = time_terms[i - 1] + self.denoiser.state_term(state)
-        return (eps - self.denoiser.forward_terms(a_i, cond)).pow(2).mean(dim=-1)
+        eps_pred = self.denoiser.forward_terms(a_i, cond)
+        return (eps - eps_pred).pow(2).mean(dim=-1), self.schedule.predict_a0(a_i, eps_pred, i).clamp(-1.0, 1.0)
 
 
 class VAEPolicy(nn.Module):

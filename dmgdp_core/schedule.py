@@ -70,6 +70,11 @@ class VPSchedule(nn.Module):
         idx = i - 1
         return self.sqrt_alphas_cumprod[idx, None] * a0 + self.sqrt_one_minus_alphas_cumprod[idx, None] * eps
 
+    def predict_a0(self, a_i: torch.Tensor, eps_pred: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
+        """a^0 = (a^i - sqrt(1 - abar_i) eps) / sqrt(abar_i), unclipped. a_i, eps_pred: [B, A]; i: [B] long in 1..N."""
+        idx = i - 1
+        return self.x0_a_coef[idx, None] * a_i - self.x0_eps_coef[idx, None] * eps_pred
+
     def reverse_step(self, a_i: torch.Tensor, eps_pred: torch.Tensor, i: int, z: torch.Tensor) -> torch.Tensor:
         """One reverse step from a^i to a^{i-1} with this schedule's sampler; i is a Python int in 1..N."""
         k = i - 1

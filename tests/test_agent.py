@@ -183,3 +183,59 @@ def test_the_diffusion_ql_q_term_is_one_critic_over_the_others_magnitude(buffer)
     assert seen == by_hand  # both critics get their turn
     _, paper, _ = Agent(small_config("dql"), 5, 2).actor_objective(batch, fake, None, torch.full((64,), 2.0))
     assert paper["q_loss"].requires_grad  # -Q_1(s, pi(s)) / E|2|
+
+
+def test_edp_estimate_is_a0_from_the_bc_pass_by_hand():
+    """EDP's action: a^0 = (a^i - sqrt(1 - abar_i) eps_theta) / sqrt(abar_i), clipped, from the BC pass's own i and eps."""
+    agent = Agent(small_config("dql", actor_update="edp"), 5, 2)
+    actor, s = agent.actor, torch.randn(64, 5)
+    a = torch.rand(64, 2) * 2 - 1
+    torch.manual_seed(3)
+    bc, estimate = actor.bc_loss_and_estimate(s, a)
+    torch.manual_seed(3)  # the same draws, by hand
+    i = torch.randint(1, actor.n_timesteps + 1, (64,))
+    eps = torch.randn_like(a)
+    abar = actor.schedule.alphas_cumprod[i - 1, None]
+    a_i = abar.sqrt() * a + (1 - abar).sqrt() * eps
+    eps_pred = actor.denoiser(a_i, i, s)
+    torch.testing.assert_close(bc, (eps - eps_pred).pow(2).mean(-1), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(estimate, ((a_i - (1 - abar).sqrt() * eps_pred) / abar.sqrt()).clamp(-1, 1),
+                               rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("algo", ["dql", "dmgdp"])
+def test_edp_actor_step_never_backpropagates_through_the_chain(algo, buffer):
+    """With actor_update=edp no sample of the actor's chain carries a graph (dmgdp still samples it for
+    D, detached; the critic's target samples the EMA actor), and the actor still learns."""
+    batch = buffer.sample(64, torch.Generator().manual_seed(0))
+    agent = Agent(small_config(algo, actor_update="edp", policy_delay=1), 5, 2)
+    chain = agent.actor.sample
+    graphs = []
+
+    def sample(*args, **kwargs):
+        out = chain(*args, **kwargs)
+        graphs.append(out.requires_grad)
+        return out
+
+    agent.actor.sample = sample
+    before = [p.detach().clone() for p in agent.actor.parameters()]
+    metrics = agent.update(batch)
+    assert len(graphs) == (algo == "dmgdp") and not any(graphs)
+    assert all(torch.isfinite(v).all() for v in metrics.values())
+    assert any(not torch.equal(b, p) for b, p in zip(before, agent.actor.parameters()))
+    torch.manual_seed(0)
+    assert "grad/actor_q_term" in agent.actor_term_grad_norms(batch)
+    agent.actor.sample = chain
+    torch.manual_seed(0)
+    chained = Agent(small_config(algo, policy_delay=1), 5, 2)
+    chained.actor.sample = sample
+    graphs.clear()
+    chained.update(batch)
+    assert any(graphs)  # the full-chain variant does back-propagate through it
+
+
+def test_edp_needs_a_diffusion_policy():
+    with pytest.raises(ValueError, match="edp.*diffusion"):
+        TrainConfig(algo="gaussian", actor_update="edp")
+    with pytest.raises(ValueError, match="actor_update"):
+        TrainConfig(actor_update="onestep")
