@@ -13,6 +13,7 @@ Only numpy and onnxruntime do the work here (through `export.runtime`): never to
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import signal
 import threading
@@ -344,13 +345,18 @@ def main(args=None) -> int:
         while not stop.is_set():
             executor.spin_once(timeout_sec=SPIN_PERIOD_S)
     finally:
-        # DDS teardown has been seen to hang (a spinning participant): a stop must still end the process.
+        # DDS teardown has been seen to hang (README, "Known issue"): a stop must still end the process.
+        # The timer exits 0 after the grace period; should the hang hold the GIL, so that no Python
+        # thread runs, faulthandler's native watchdog writes every thread's stack to stderr and exits 1.
         guard = threading.Timer(SHUTDOWN_GRACE_S, os._exit, args=(0,))
         guard.daemon = True
         guard.start()
+        faulthandler.dump_traceback_later(2 * SHUTDOWN_GRACE_S, exit=True)
         if node is not None:
+            node.get_logger().info("stopping")
             node.destroy_node()
         rclpy.try_shutdown()
+        faulthandler.cancel_dump_traceback_later()
         guard.cancel()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
