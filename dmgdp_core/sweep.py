@@ -25,6 +25,7 @@ A sweep config (YAML):
 from __future__ import annotations
 
 import datetime
+import fcntl
 import itertools
 import json
 import os
@@ -208,20 +209,29 @@ def run_sweep(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | 
 
 def _run_sequential(config: SweepConfig, sweep_dir: str | os.PathLike) -> dict:
     """The trials one after another in this process, without Ray (beside a running sweep, or where
-    Ray is not wanted). Same run folders; a finished trial is skipped, a stopped one resumes."""
+    Ray is not wanted). Same run folders; a finished trial is skipped, a stopped one resumes. Several
+    such workers may share one sweep folder: each trial is claimed by a lock that its worker holds
+    while it trains (released by the kernel if the worker dies), and the others pass it by."""
     check_datasets(config)
     sweep_dir = Path(sweep_dir).resolve()
-    sweep_dir.mkdir(parents=True, exist_ok=True)
+    (sweep_dir / "runs").mkdir(parents=True, exist_ok=True)
     (sweep_dir / "sweep.json").write_text(json.dumps(config.__dict__, indent=2))
     failed = []
     for point in config.trials():
         done = sweep_dir / "runs" / trial_name(point) / "result.json"
         if done.exists() and json.loads(done.read_text()).get("done"):
             continue
-        try:
-            train_trial(point, str(sweep_dir), config.steps, config.set)
-        except Exception as exc:  # one failed trial does not stop the others; the count says it failed
-            failed.append(f"{trial_name(point)}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+        with open(sweep_dir / "runs" / f"{trial_name(point)}.lock", "w") as claim:
+            try:
+                fcntl.flock(claim, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                continue  # another worker trains it
+            if done.exists() and json.loads(done.read_text()).get("done"):
+                continue  # finished while this worker waited for its claim
+            try:
+                train_trial(point, str(sweep_dir), config.steps, config.set)
+            except Exception as exc:  # one failed trial does not stop the others; the count says it failed
+                failed.append(f"{trial_name(point)}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
     return {"sweep_dir": str(sweep_dir), "trials": len(config.trials()), "failed": len(failed), "errors": failed,
             "restored": False}
 

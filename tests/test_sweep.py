@@ -1,5 +1,6 @@
 """Sweeps on Ray Tune: config checks, and a tiny sweep run end to end, killed, resumed and reported."""
 
+import fcntl
 import json
 import os
 import subprocess
@@ -111,3 +112,19 @@ def test_a_sequential_sweep_runs_without_ray_and_skips_finished_trials(datasets_
     assert (run / "metrics.csv").stat().st_mtime == stamp  # finished: not run again
     sessions = [json.loads(line) for line in (out / "sessions.jsonl").read_text().splitlines()]
     assert [s["address"] for s in sessions] == ["sequential, no Ray"] * 2
+
+
+def test_sequential_workers_pass_by_a_trial_another_worker_has_claimed(datasets_root, tmp_path):
+    config = tmp_path / "two.yaml"
+    config.write_text(yaml.safe_dump({**TINY, "algos": [], "variants": {"dql-lam2": {"algo": "dql", "lam": 2.0},
+                                                                         "bc": {"algo": "bc"}}}))
+    out = tmp_path / "sweep"
+    (out / "runs").mkdir(parents=True)
+    claimed = "test-hopper-random-v0__dql-lam2__seed0"
+    with open(out / "runs" / f"{claimed}.lock", "w") as claim:
+        fcntl.flock(claim, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a worker that is training it
+        run_cli("sweep", str(config), "--sweep-dir", str(out), "--sequential", env_root=datasets_root)
+        assert not (out / "runs" / claimed).exists()
+        assert json.loads((out / "runs" / "test-hopper-random-v0__bc__seed0" / "result.json").read_text())["done"]
+    run_cli("sweep", str(config), "--sweep-dir", str(out), "--sequential", env_root=datasets_root)
+    assert json.loads((out / "runs" / claimed / "result.json").read_text())["done"]
