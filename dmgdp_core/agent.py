@@ -39,6 +39,9 @@ class Agent(nn.Module):
         self.actor = make_policy(spec.policy, obs_dim, act_dim, config.hidden_dim, config.n_timesteps,
                                  config.beta_min, config.beta_max, config.sampler)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)  # the EMA actor of Eq. 16
+        # The update's reverse chains under torch.compile (TrainConfig.compile); acting stays eager. The
+        # policy is an argument, not bound, so the one compiled function serves actor, EMA actor and copies.
+        self._compiled_sample = torch.compile(type(self.actor).sample, dynamic=False) if config.compile else None
         self.critic = TwinCritic(obs_dim, act_dim, config.hidden_dim)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.discriminator = StackedDiscriminator(obs_dim, act_dim, config.disc_hidden) if spec.use_discriminator else None
@@ -86,9 +89,18 @@ class Agent(nn.Module):
         return metrics
 
     # ------------------------------------------------------------------ stages
+    def _chain(self, state: torch.Tensor, policy: nn.Module | None = None) -> torch.Tensor:
+        """policy.sample(state) (the actor by default), compiled or not; the noise is drawn here, eagerly,
+        so a compiled run draws the same random numbers as an uncompiled one."""
+        policy = policy or self.actor
+        noise = torch.randn(policy.noise_shape(state.shape[0]), device=state.device)
+        if self._compiled_sample is None:
+            return policy.sample(state, noise)
+        return self._compiled_sample(policy, state, noise)
+
     def _sample_pairs(self, b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """pi(s), pi(s') by one chain over [s; s'] (rows are independent: the same as two chains of B)."""
-        return self.actor.sample(torch.cat([b.obs, b.next_obs])).chunk(2)
+        return self._chain(torch.cat([b.obs, b.next_obs])).chunk(2)
 
     def _update_discriminator(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor) -> dict[str, torch.Tensor]:
         """Eq. 18 on stacked neighbour pairs: real (s, a, s', a'), fake (s, pi(s), s', pi(s')), `disc_steps`
@@ -116,10 +128,10 @@ class Agent(nn.Module):
             if cfg.max_q_backup:
                 n = cfg.backup_samples
                 next_obs_rpt = b.next_obs.repeat_interleave(n, dim=0)
-                next_q1, next_q2 = self.critic_target(next_obs_rpt, self.actor_target.sample(next_obs_rpt))
+                next_q1, next_q2 = self.critic_target(next_obs_rpt, self._chain(next_obs_rpt, self.actor_target))
                 next_q1, next_q2 = next_q1.view(-1, n).amax(1), next_q2.view(-1, n).amax(1)
             else:
-                next_q1, next_q2 = self.critic_target(b.next_obs, self.actor_target.sample(b.next_obs))
+                next_q1, next_q2 = self.critic_target(b.next_obs, self._chain(b.next_obs, self.actor_target))
             target = losses.td_target(b.reward, b.not_done, next_q1, next_q2, cfg.discount)
         q1, q2 = self.critic(b.obs, b.act)
         loss = losses.critic_loss(q1, q2, target)
@@ -145,7 +157,7 @@ class Agent(nn.Module):
             if fake is None and spec.use_discriminator:
                 fake, fake_next = self._sample_pairs(b)
             elif fake is None:
-                fake = self.actor.sample(b.obs)
+                fake = self._chain(b.obs)
             bc = self.actor.bc_loss(b.obs, b.act)
         weight = torch.ones_like(bc)
         score = None

@@ -24,10 +24,16 @@ def synthetic_transitions(obs_dim: int, act_dim: int, size: int = 100_000, episo
                        np.roll(act, -1, 0), np.zeros(size, bool), ~has_next, has_next)
 
 
-def bench_settings(precisions: tuple[str, ...] = ("fp32",), actor_updates: tuple[str, ...] = ("chain",)) -> dict[str, dict]:
-    """Each precision x actor update as a named setting: "fp32", "bf16", "fp32+edp", "bf16+edp"."""
-    return {precision + ("" if update == "chain" else f"+{update}"): {"precision": precision, "actor_update": update}
-            for update in actor_updates for precision in precisions}
+def bench_settings(precisions: tuple[str, ...] = ("fp32",), actor_updates: tuple[str, ...] = ("chain",),
+                   compiles: tuple[bool, ...] = (False,)) -> dict[str, dict]:
+    """Each precision x actor update x compile as a named setting: "fp32", "bf16+edp", "fp32+compile", ..."""
+    settings = {}
+    for compiled in compiles:
+        for update in actor_updates:
+            for precision in precisions:
+                name = precision + ("" if update == "chain" else f"+{update}") + ("+compile" if compiled else "")
+                settings[name] = {"precision": precision, "actor_update": update, "compile": compiled}
+    return settings
 
 
 def bench_train_step(algo: str, obs_dim: int, act_dim: int, batch: int, steps: int = 200, warmup: int = 20,

@@ -124,10 +124,12 @@ def _bench_train_step(args: argparse.Namespace) -> int:
 
     precisions = PRECISIONS if args.precision == "both" else (args.precision,)
     updates = ACTOR_UPDATES if args.actor_update == "both" else (args.actor_update,)
+    compiles = {"off": (False,), "on": (True,), "both": (False, True)}[args.compile]
     overrides = {} if args.policy_delay is None else {"policy_delay": args.policy_delay}
     print_bench(bench_train_step(args.algo, args.obs_dim, args.act_dim, args.batch, args.steps,
                                  device=args.device, threads=args.threads,
-                                 settings=bench_settings(precisions, updates), profile=args.profile, **overrides))
+                                 settings=bench_settings(precisions, updates, compiles), profile=args.profile,
+                                 **overrides))
     return 0
 
 
@@ -344,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="both: fp32 and bf16 autocast in alternating rounds of one run (default)")
     p.add_argument("--actor-update", default="chain", choices=[*ACTOR_UPDATES, "both"],
                    help="chain (default), edp (one-step action estimate), or both, crossed with --precision")
+    p.add_argument("--compile", default="off", choices=["off", "on", "both"],
+                   help="TrainConfig.compile: torch.compile over the update's reverse chains (warm-up excluded)")
     p.add_argument("--policy-delay", type=int, default=None, help="override TrainConfig.policy_delay")
     p.add_argument("--profile", action="store_true", help="also print where a step's time goes, by op group")
     p.set_defaults(func=_bench_train_step)

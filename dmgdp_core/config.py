@@ -55,6 +55,10 @@ class TrainConfig:
     # fp32, or bf16: the update under torch.autocast(bfloat16), so matmuls run in bfloat16 (AMX tiles
     # on this CPU, tensor cores on a GPU) while weights, optimiser state and losses stay float32.
     precision: str = "fp32"
+    # torch.compile (inductor) over the actor's reverse chain, the one part where it paid here:
+    # 1.2x on the chain's forward + backward, 0.9x on a plain MLP (reports/compile-cpu-small). The
+    # chain's noise is drawn eagerly, so a compiled run draws the same random numbers as an eager one.
+    compile: bool = False
     steps: int = 1_000_000  # gradient steps
     batch_size: int = 256
 

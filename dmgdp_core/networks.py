@@ -63,7 +63,36 @@ class _MishFunction(torch.autograd.Function):
 _NATIVE_DTYPES = (torch.float32, torch.bfloat16)
 
 
+# Under torch.compile the C kernels run as custom ops, opaque to inductor, so that the compiled graph
+# keeps them: inductor's own Mish was slower than the C kernel here (reports/compile-cpu-small).
+@torch.library.custom_op("dmgdp::mish", mutates_args=())
+def _mish_op(x: torch.Tensor) -> torch.Tensor:
+    x, y = x.contiguous(), torch.empty_like(x)
+    lib = mish_library()
+    (lib.mish_forward_bf16 if x.dtype == torch.bfloat16 else lib.mish_forward)(x.data_ptr(), y.data_ptr(), x.numel())
+    return y
+
+
+@torch.library.custom_op("dmgdp::mish_backward", mutates_args=())
+def _mish_backward_op(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    x, grad = x.contiguous(), grad.to(x.dtype).contiguous()
+    out = torch.empty_like(x)
+    lib = mish_library()
+    (lib.mish_backward_bf16 if x.dtype == torch.bfloat16 else lib.mish_backward)(
+        x.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
+    return out
+
+
+_mish_op.register_fake(lambda x: torch.empty_like(x))
+_mish_backward_op.register_fake(lambda x, grad: torch.empty_like(x))
+_mish_op.register_autograd(lambda ctx, grad: _mish_backward_op(ctx.saved_tensors[0], grad),
+                           setup_context=lambda ctx, inputs, output: ctx.save_for_backward(inputs[0]))
+
+
 def mish(x: torch.Tensor) -> torch.Tensor:
+    if torch.compiler.is_compiling():
+        native = x.device.type == "cpu" and x.dtype in _NATIVE_DTYPES and mish_library() is not None
+        return _mish_op(x) if native else F.mish(x)
     return _MishFunction.apply(x)
 
 

@@ -208,16 +208,20 @@ def test_edp_actor_step_never_backpropagates_through_the_chain(algo, buffer):
     """With actor_update=edp no sample of the actor's chain carries a graph (dmgdp still samples it for
     D, detached; the critic's target samples the EMA actor), and the actor still learns."""
     batch = buffer.sample(64, torch.Generator().manual_seed(0))
-    agent = Agent(small_config(algo, actor_update="edp", policy_delay=1), 5, 2)
-    chain = agent.actor.sample
     graphs = []
 
-    def sample(*args, **kwargs):
-        out = chain(*args, **kwargs)
-        graphs.append(out.requires_grad)
-        return out
+    def spied(agent):
+        chain = agent.actor.sample
 
-    agent.actor.sample = sample
+        def sample(*args, **kwargs):
+            out = chain(*args, **kwargs)
+            graphs.append(out.requires_grad)
+            return out
+
+        agent.actor.sample = sample
+        return agent
+
+    agent = spied(Agent(small_config(algo, actor_update="edp", policy_delay=1), 5, 2))
     before = [p.detach().clone() for p in agent.actor.parameters()]
     metrics = agent.update(batch)
     assert len(graphs) == (algo == "dmgdp") and not any(graphs)
@@ -225,13 +229,9 @@ def test_edp_actor_step_never_backpropagates_through_the_chain(algo, buffer):
     assert any(not torch.equal(b, p) for b, p in zip(before, agent.actor.parameters()))
     torch.manual_seed(0)
     assert "grad/actor_q_term" in agent.actor_term_grad_norms(batch)
-    agent.actor.sample = chain
-    torch.manual_seed(0)
-    chained = Agent(small_config(algo, policy_delay=1), 5, 2)
-    chained.actor.sample = sample
     graphs.clear()
-    chained.update(batch)
-    assert any(graphs)  # the full-chain variant does back-propagate through it
+    spied(Agent(small_config(algo, policy_delay=1), 5, 2)).update(batch)
+    assert graphs and all(graphs)  # the full-chain variant does back-propagate through it
 
 
 def test_edp_needs_a_diffusion_policy():

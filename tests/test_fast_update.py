@@ -2,7 +2,8 @@
 
 Tolerance: losses and parameters agree to 1e-4 (absolute and relative) after 12 steps. The two
 paths differ only by float32 rounding (the split first layer, the exp-form Mish, the chain over
-[s; s'] as one batch), which Adam's normalised updates keep at the 1e-6 level per step.
+[s; s'] as one batch, and with `compile` inductor's fused reverse-step arithmetic), which Adam's
+normalised updates keep at the 1e-6 level per step.
 """
 
 import copy
@@ -21,12 +22,13 @@ STEPS = 12
 
 
 @pytest.mark.filterwarnings("ignore:Seems like:UserWarning")
-@pytest.mark.parametrize("algo, sampler", [("dmgdp", "posterior"), ("dql", "posterior"), ("dmgdp-noconf", "posterior"),
-                                           ("dmgdp", "literal")])
-def test_fast_update_matches_the_plain_reference(algo, sampler):
+@pytest.mark.parametrize("algo, sampler, compiled", [
+    ("dmgdp", "posterior", False), ("dql", "posterior", False), ("dmgdp-noconf", "posterior", False),
+    ("dmgdp", "literal", False), pytest.param("dmgdp", "posterior", True, marks=pytest.mark.slow)])
+def test_fast_update_matches_the_plain_reference(algo, sampler, compiled):
     torch.manual_seed(0)
     config = TrainConfig(algo=algo, steps=100, hidden_dim=64, disc_hidden=(64, 48), ema_start=4, ema_every=2,
-                         sampler=sampler)
+                         sampler=sampler, compile=compiled)
     transitions = synthetic_transitions(17, 6, size=2000, episode_len=100)
     buffer = ReplayBuffer(transitions, Normalizer.fit(transitions.observations))
     fast = Agent(config, 17, 6)
