@@ -7,15 +7,17 @@ import time
 import rclpy
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
+RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT,
+               # rclpy's sensor-data profile: best effort, volatile; its depth is the `depth` given here
+               "sensor_data": ReliabilityPolicy.BEST_EFFORT}
 WARN_EVERY_S = 5.0  # the nodes' throttle for a warning that repeats
 
 
-def keep_last_qos(reliability: str, depth: int) -> QoSProfile:
+def keep_last_qos(reliability: str, depth: int, parameter: str = "qos_reliability") -> QoSProfile:
     """The nodes' topic QoS: KEEP_LAST `depth`, `reliability` one of RELIABILITY (else a ValueError
-    naming the parameter)."""
+    naming `parameter`)."""
     if reliability not in RELIABILITY:
-        raise ValueError(f"parameter qos_reliability must be one of {list(RELIABILITY)}, got {reliability!r}")
+        raise ValueError(f"parameter {parameter} must be one of {list(RELIABILITY)}, got {reliability!r}")
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth), reliability=RELIABILITY[reliability])
 
 

@@ -31,6 +31,10 @@ class ObservationError(ValueError):
     """An observation (or previous action) of the wrong shape or with NaN / Inf values."""
 
 
+class NonFiniteObservation(ObservationError):
+    """An observation (or previous action) holding NaN or Inf values."""
+
+
 class OutOfBoundsObservation(ObservationError):
     """A finite observation outside the model's observation bounds (with out_of_bounds="reject")."""
 
@@ -190,7 +194,7 @@ class PolicyRuntime:
         if batch.ndim != 2 or batch.shape[1] != dim or batch.shape[0] == 0:
             raise ObservationError(f"{name} must have shape [{dim}] or [batch, {dim}], got {list(arr.shape)}")
         if not np.isfinite(batch).all():
-            raise ObservationError(f"{name} holds NaN or Inf values")
+            raise NonFiniteObservation(f"{name} holds NaN or Inf values")
         return batch
 
     def validate_observation(self, observation) -> np.ndarray:

@@ -19,6 +19,7 @@ from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import SetBool, Trigger
 
 from dmgdp_core.dds import wait_for_peer
 from dmgdp_core.processes import loopback_ros_env, stop_process
@@ -121,6 +122,14 @@ class Probe:
         assert len(self.actions) == before + 1
         return self.actions[-1]
 
+    def request_served(self, msg, processed_before: int, timeout: float = 10.0) -> list[np.ndarray]:
+        """Like `request`, on a node that may also be publishing safe actions: sends `msg`, waits for the
+        node's processed count to pass `processed_before`, returns every action received since the send."""
+        before = len(self.actions)
+        self.send(msg)
+        self.status_where(lambda v: int(v["processed"]) > processed_before, timeout)
+        return self.actions[before:]
+
     def idle(self, seconds: float) -> None:
         spin_until(self.node, lambda: False, seconds)
 
@@ -152,3 +161,23 @@ def set_model(probe: Probe, path) -> tuple[bool, str]:
     rclpy.spin_until_future_complete(probe.node, future, timeout_sec=10.0)
     result = future.result().results[0]
     return result.successful, result.reason
+
+
+def call_enable(probe: Probe, enabled: bool, node: str = "policy_node"):
+    return _call(probe, SetBool, f"/{node}/enable", SetBool.Request(data=enabled))
+
+
+def call_trigger(probe: Probe, service: str, node: str = "policy_node"):
+    return _call(probe, Trigger, f"/{node}/{service}", Trigger.Request())
+
+
+def _call(probe: Probe, srv_type, name: str, request):
+    client = probe.node.create_client(srv_type, name)
+    try:
+        assert client.wait_for_service(timeout_sec=10.0), f"no service {name}"
+        future = client.call_async(request)
+        rclpy.spin_until_future_complete(probe.node, future, timeout_sec=10.0)
+        assert future.done(), f"{name} did not answer"
+        return future.result()
+    finally:
+        probe.node.destroy_client(client)

@@ -172,7 +172,13 @@ BAD_PARAMETERS = [
     (dict(qos_depth=0), "qos_depth must be in [1"),
     (dict(rate_hz="fast"), "rate_hz must be a float"),
     (dict(out_of_bounds="ignore"), "out_of_bounds must be one of"),
-    (dict(qos_reliability="sometimes"), "qos_reliability must be one of"),
+    (dict(observation_qos="sometimes"), "observation_qos must be one of"),
+    (dict(action_qos="sensor_data"), "action_qos must be one of"),
+    (dict(qos_reliability="reliable"), "unknown parameter(s) ['qos_reliability']"),
+    (dict(action_max=["a", "b", "c"]), "action_max must be a list of numbers"),
+    (dict(action_max=[-5.0, -5.0, -5.0]), "leave no room"),
+    (dict(on_timeout="hold_measured"), "hold_measured needs observation_type joint_state"),
+    (dict(max_action_rate=-1.0), "max_action_rate must be in [0"),
     (dict(observation_type="joint_state", joint_names=["a", "b", "a", "c", "d", "e", "f"],
           joint_state_fields=["position"]), "joint_names names ['a'] more than once"),
 ]
@@ -192,6 +198,16 @@ def test_every_bad_parameter_is_a_one_line_fatal_and_exit_1(node_env, models, tm
         finally:
             for node in nodes:  # a node that did not exit must not outlive the test
                 node.stop(timeout=5.0)
+
+
+def test_arguments_rcl_cannot_parse_are_a_fatal_and_exit_1(node_env, models, tmp_path):
+    node = NodeProcess("policy_node", params(model_path=models["k1"], action_max=[1.0, "x", 2.0]),
+                       tmp_path / "mixed.log", env=node_env)
+    try:
+        assert node.proc.wait(120) == 1, node.log()
+        assert "cannot start: bad --ros-args" in node.log() and "Traceback" not in node.log()  # rcl adds its own ERROR line
+    finally:
+        node.stop(timeout=5.0)
 
 
 @pytest.mark.parametrize("model, extra, message", [
@@ -236,8 +252,9 @@ def test_extreme_observations_are_dropped_or_clipped_never_served_at_full_scale(
     for scale in (10.0, 1e3, 1e30):
         probe.send(np.full(7, scale))
     probe.idle(1.0)
-    assert len(probe.actions) == 2  # one served, then only the watchdog's safe action
-    np.testing.assert_array_equal(probe.actions[-1], [0.0, 0.0, 0.0])
+    assert len(probe.actions) >= 2  # one served, then only the watchdog's safe action, repeated
+    for action in probe.actions[1:]:
+        np.testing.assert_array_equal(action, [0.0, 0.0, 0.0])
     status = probe.status_where(lambda v: v["dropped_out_of_bounds"] == "3")
     assert status["processed"] == "1" and status["timeouts"] == "1"
 

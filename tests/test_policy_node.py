@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 
 from export.runtime import PolicyRuntime  # noqa: E402
 from tests.helpers import ROOT  # noqa: E402
-from tests.ros_helpers import NodeProcess, params, set_model  # noqa: E402
+from tests.ros_helpers import NodeProcess, call_enable, call_trigger, params, set_model  # noqa: E402
 
 OBS = np.linspace(-1.0, 1.0, 7)
 
@@ -47,28 +47,91 @@ def test_actions_equal_the_runtime_and_bad_observations_are_dropped(start, node_
     assert "dropped" in node.log()  # the throttled warning
 
 
-def test_watchdog_publishes_the_zero_action_once_then_stays_silent(start, node_models):
+def test_watchdog_disarms_and_repeats_the_zero_action_until_enabled(start, node_models):
     node, probe = start(model_path=node_models["k1"], observation_timeout_s=0.3, on_timeout="zero")
     probe.request(OBS)
     probe.idle(1.5)
-    assert len(probe.actions) == 2, f"expected one safe action after the timeout, got {len(probe.actions) - 1}"
-    np.testing.assert_array_equal(probe.actions[-1], [0.0, 0.0, 0.0])  # zero lies inside [-2,-1,0]..[2,1,1]
+    safe = probe.actions[1:]
+    # after 0.3 s the safe action, then again at the command rate (event mode before any input
+    # period is known: timeout / 5 = 60 ms) for the remaining 1.2 s
+    assert len(safe) >= 8, f"expected the safe action repeated, got {len(safe)}"
+    for action in safe:
+        np.testing.assert_array_equal(action, [0.0, 0.0, 0.0])  # zero lies inside [-2,-1,0]..[2,1,1]
     status = probe.status_where(lambda v: v["timeouts"] == "1")
-    assert status["level"] == DiagnosticStatus.WARN
-    probe.request(OBS)  # observations return: the node serves again
-    assert probe.status_where(lambda v: v["processed"] == "2")["level"] != DiagnosticStatus.ERROR
+    assert status["level"] == DiagnosticStatus.WARN and status["armed"] == "false"
+    count = len(probe.actions)
+    probe.send(OBS)  # observations return, but without auto_resume the node stays disarmed
+    probe.idle(0.3)
+    assert all(np.array_equal(a, [0.0, 0.0, 0.0]) for a in probe.actions[count:])
+    assert probe.status_where(lambda v: v["received"] == "2")["processed"] == "1"
+    assert call_enable(probe, True).success
+    since = probe.request_served(OBS, processed_before=1)
+    assert any(not np.array_equal(a, [0.0, 0.0, 0.0]) for a in since), "no served action after ~/enable"
 
 
-def test_timer_mode_acts_at_its_rate_and_holds_on_timeout(start, node_models):
-    node, probe = start(model_path=node_models["k1"], mode="timer", rate_hz=40.0, observation_timeout_s=0.5,
-                        on_timeout="hold")
-    probe.send(OBS)
-    probe.idle(1.5)
-    served = len(probe.actions)
-    assert served >= 10, f"timer mode at 40 Hz served only {served} actions in 0.5 s of fresh data"
-    np.testing.assert_array_equal(probe.actions[-1], probe.actions[-2])  # the held action, once
+def test_auto_resume_serves_again_when_observations_return(start, node_models):
+    node, probe = start(model_path=node_models["k1"], observation_timeout_s=0.3, auto_resume=True)
+    probe.request(OBS)
+    probe.status_where(lambda v: v["timeouts"] == "1" and v["armed"] == "true")  # timed out, still armed
+    since = probe.request_served(OBS, processed_before=1)
+    assert any(not np.array_equal(a, [0.0, 0.0, 0.0]) for a in since), "no served action after the timeout"
+
+
+def test_enable_false_disarms_at_once_and_the_safe_action_repeats(start, node_models):
+    node, probe = start(model_path=node_models["k1"], observation_timeout_s=0.5, on_timeout="hold_last")
+    served = probe.request(OBS)
+    assert call_enable(probe, False).success
     probe.idle(0.5)
-    assert len(probe.actions) == served, "the node kept publishing on stale data"
+    held = probe.actions[1:]
+    assert len(held) >= 3 and all(np.array_equal(a, served) for a in held)  # hold_last: the served action
+    count = len(probe.actions)
+    probe.send(OBS)
+    probe.idle(0.3)
+    assert all(np.array_equal(a, served) for a in probe.actions[count:])  # nothing new is served
+    assert probe.status_where(lambda v: v["received"] == "2")["processed"] == "1"
+
+
+def test_timer_mode_acts_on_new_observations_and_repeats_the_safe_action(start, node_models):
+    node, probe = start(model_path=node_models["k1"], mode="timer", rate_hz=40.0, observation_timeout_s=0.5,
+                        on_timeout="hold_last")
+    probe.send(OBS)
+    probe.idle(0.4)
+    served = list(probe.actions)
+    assert len(served) >= 8, f"timer mode at 40 Hz sent only {len(served)} commands in 0.4 s"
+    # one observation: one inference, then the same command at every tick (not new noise each tick)
+    assert all(np.array_equal(a, served[0]) for a in served)
+    assert probe.status_where(lambda v: v["processed"] == "1")["received"] == "1"
+    probe.idle(1.0)  # stale: the held safe action continues at the timer's rate
+    assert len(probe.actions) >= len(served) + 20
+    assert all(np.array_equal(a, served[0]) for a in probe.actions)
+    assert probe.status_where(lambda v: v["timeouts"] == "1")["armed"] == "false"
+
+
+def test_reset_starts_a_new_episode_and_limits_shape_the_action(start, node_models):
+    node, probe = start(model_path=node_models["k1"], action_max=[0.5, 0.5, 0.5], seed=2)
+    reference = PolicyRuntime(node_models["k1"], seed=2)
+    np.testing.assert_allclose(probe.request(OBS), np.minimum(reference.act(OBS).action, 0.5), atol=1e-7)
+    assert call_trigger(probe, "reset").success
+    reference.reset()  # the same new episode: no previous observation or action for the OOD pair
+    second = reference.act(OBS * 0.5)
+    np.testing.assert_allclose(probe.request(OBS * 0.5), np.minimum(second.action, 0.5), atol=1e-7)
+    status = probe.status_where(lambda v: v["processed"] == "2")
+    assert status["resets"] == "1"
+    assert float(status["ood_score"]) == pytest.approx(float(second.ood_score), rel=1e-5)
+
+
+def test_the_slew_limit_bounds_the_change_between_actions(start, node_models):
+    node, probe = start(model_path=node_models["k1"], max_action_rate=0.5, seed=4)
+    reference = PolicyRuntime(node_models["k1"], seed=4)
+    unslewed = [reference.act(OBS).action, reference.act(-OBS).action]
+    sent = time.monotonic()
+    first = probe.request(OBS)
+    time.sleep(0.2)
+    second = probe.request(-OBS)
+    bound = 0.5 * (time.monotonic() - sent)  # the node's interval between the two is shorter than this
+    np.testing.assert_allclose(first, unslewed[0], atol=1e-7)
+    assert np.abs(unslewed[1] - unslewed[0]).max() > bound, "the model's own change is too small to test the limit"
+    assert np.abs(second - first).max() <= bound + 1e-9
 
 
 def test_joint_state_observations_are_reordered_by_joint_name(start, node_models):
@@ -169,7 +232,7 @@ def test_the_example_params_file_lists_every_parameter_with_its_declared_type():
     from dmgdp_ros.policy_node import PARAMETERS, _typed
 
     values = yaml.safe_load((ROOT / "dmgdp_ros" / "config" / "policy_node.yaml").read_text())
-    values = values["policy_node"]["ros__parameters"]
+    values = values["/**"]["ros__parameters"]
     assert set(values) == set(PARAMETERS)
     for name, value in values.items():
         _typed(name, value, PARAMETERS[name][1])  # raises on a value of the wrong type

@@ -1,19 +1,28 @@
 # Example parameters: ros2 run dmgdp_ros policy_node --ros-args --params-file policy_node.yaml
-policy_node:
+# `/**:` applies to the node under any name and namespace (a bare `policy_node:` key would not reach
+# /robot1/policy_node).
+/**:
   ros__parameters:
     model_path: models/halfcheetah-medium-dmgdp.onnx
     model_sha256: ""                # when set, any other file is refused (start-up and reloads)
+    autostart: true                 # false: wait for a lifecycle manager to configure and activate
     observation_topic: observation
     action_topic: action            # e.g. /forward_effort_controller/commands for ros2_control
     observation_type: float64_multi_array   # or joint_state
     joint_names: []                 # joint_state only: the order the model expects
     joint_state_fields: [position, velocity]
-    mode: event                     # event: one action per observation; timer: rate_hz on the latest
+    mode: event                     # event: one action per observation; timer: rate_hz on new observations
     rate_hz: 50.0
-    qos_reliability: reliable       # or best_effort
+    resample: false                 # timer mode: true infers again at every tick (new noise)
+    observation_qos: reliable       # reliable, best_effort or sensor_data
+    action_qos: reliable            # reliable (what ros2_control subscribes with) or best_effort
     qos_depth: 1
-    observation_timeout_s: 0.5
-    on_timeout: zero                # zero or hold
+    observation_timeout_s: 0.5      # then disarmed, the safe action repeated at the command rate
+    auto_resume: false              # true: serve again when observations return, without ~/enable
+    on_timeout: zero                # zero (velocity, effort), hold_measured (position) or hold_last
+    action_min: []                  # per-joint command limits inside the model's bounds; empty: the model's
+    action_max: []
+    max_action_rate: 0.0            # slew limit, action units per second; 0: none
     out_of_bounds: reject           # reject (drop, count, safe action after the timeout), clip or allow
     candidates: 0                   # 0: the model's K; any other value must equal it
     seed: 0

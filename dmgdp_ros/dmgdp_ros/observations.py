@@ -33,6 +33,7 @@ class JointStateReader:
             if repeated:
                 raise ValueError(f"{what} names {repeated} more than once")
         self.joint_names, self.fields = list(joint_names), list(fields)
+        self.measured_positions: np.ndarray | None = None  # the last valid message's positions, model order
 
     @property
     def size(self) -> int:
@@ -53,4 +54,8 @@ class JointStateReader:
             if len(values) != len(msg.name):
                 raise MalformedObservation(f"joint_state has {len(msg.name)} names but {len(values)} {field} values")
             parts.append(np.asarray(values, dtype=np.float64)[rows])
+        if len(msg.position) == len(msg.name):
+            positions = np.asarray(msg.position, dtype=np.float64)[rows]
+            if np.isfinite(positions).all():
+                self.measured_positions = positions
         return np.concatenate(parts)

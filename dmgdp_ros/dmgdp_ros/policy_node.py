@@ -1,14 +1,22 @@
-"""policy_node: serves an exported DMGDP policy on ROS 2 topics.
+"""policy_node: serves an exported DMGDP policy on ROS 2 topics, as a managed (lifecycle) node.
 
     ros2 run dmgdp_ros policy_node --ros-args -p model_path:=policy.onnx        (ROS install)
     policy_node --ros-args -p model_path:=policy.onnx                           (pip install)
 
+Lifecycle (ros2/demos lifecycle_py): configure loads the model, checks it against itself and warms
+it up; activate arms the node, which then acts; deactivate, cleanup, shutdown and SIGINT / SIGTERM
+publish the safe action first. `autostart` (default true) configures and activates at start, so the
+node runs without a lifecycle manager.
+
 Observations (std_msgs/Float64MultiArray or sensor_msgs/JointState) in, actions
 (std_msgs/Float64MultiArray, what ros2_control's forward_command_controller takes) out.
 Nothing malformed, non-finite or stale reaches the action topic: bad observations are dropped and
-counted, a non-finite action is never published, and when observations stop for longer than
-`observation_timeout_s` the node publishes the safe action once and then stays silent.
-Only numpy and onnxruntime do the work here (through `export.runtime`): never torch.
+counted, a non-finite action is never published, every action passes the command limits
+(`safety.CommandLimits`). When valid observations stop for longer than `observation_timeout_s`, the
+watchdog (steady time, its own callback group and thread: neither a stopped /clock nor a stuck
+inference silences it) disarms the node and repeats the safe action at the command rate until
+`~/enable` arms it again (or, with `auto_resume`, until observations return). `~/reset` starts a new
+episode. Only numpy and onnxruntime do the work here (through `export.runtime`): never torch.
 """
 
 from __future__ import annotations
@@ -24,23 +32,31 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
+from std_srvs.srv import SetBool, Trigger
 
-from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos
-from export.runtime import OUT_OF_BOUNDS, ModelError, ObservationError, OutOfBoundsObservation, PolicyRuntime
+from dmgdp_core.dds import RELIABILITY, WARN_EVERY_S, keep_last_qos
+from export.runtime import (OUT_OF_BOUNDS, ModelError, NonFiniteObservation, ObservationError, OutOfBoundsObservation,
+                            PolicyRuntime)
 
 from .observations import OBSERVATION_TYPES, JointStateReader, MalformedObservation, from_multi_array
+from .safety import SAFE_ACTIONS, CommandLimits, safe_action
 
 MODES = ("event", "timer")
-TIMEOUT_ACTIONS = ("zero", "hold")
+ACTION_QOS = ("reliable", "best_effort")
 MAX_RATE_HZ = 10_000.0
 MAX_QOS_DEPTH = 1000
 MAX_PERIOD_S = 3600.0
 LATENCY_WINDOW = 1000  # inferences kept for the p50 / p99 in diagnostics
+WATCHDOG_TICK_S = 0.01  # the watchdog's resolution (steady time), at most timeout / 5
+RATE_SMOOTHING = 0.1  # event mode: the command period is an average of observation intervals
 
 # name: (default, type, description). Only model_path and model_sha256 may change while the node runs.
 PARAMETERS = {
@@ -48,6 +64,8 @@ PARAMETERS = {
                    "exported DMGDP policy (.onnx); set at runtime to swap models (checked for compatibility)"),
     "model_sha256": ("", ParameterType.PARAMETER_STRING,
                      "when set, the model file's sha256 must equal it (start-up and reloads; the model card lists it)"),
+    "autostart": (True, ParameterType.PARAMETER_BOOL,
+                  "configure and activate at start; false: wait for a lifecycle manager"),
     "observation_topic": ("observation", ParameterType.PARAMETER_STRING, "topic of the observations"),
     "action_topic": ("action", ParameterType.PARAMETER_STRING,
                      "topic of the actions (std_msgs/Float64MultiArray), e.g. /<controller>/commands"),
@@ -58,14 +76,30 @@ PARAMETERS = {
     "joint_state_fields": (["position", "velocity"], ParameterType.PARAMETER_STRING_ARRAY,
                            "joint_state only: which fields, concatenated in this order"),
     "mode": ("event", ParameterType.PARAMETER_STRING,
-             "event: one action per observation; timer: act at rate_hz on the latest observation"),
+             "event: one action per observation; timer: act at rate_hz on the latest new observation"),
     "rate_hz": (50.0, ParameterType.PARAMETER_DOUBLE, f"timer mode: actions per second, in (0, {MAX_RATE_HZ:g}]"),
-    "qos_reliability": ("reliable", ParameterType.PARAMETER_STRING, "reliable or best_effort"),
+    "resample": (False, ParameterType.PARAMETER_BOOL,
+                 "timer mode: infer again at every tick (new noise) instead of repeating the last action "
+                 "until a new observation arrives"),
+    "observation_qos": ("reliable", ParameterType.PARAMETER_STRING,
+                        f"QoS of the observation subscription: one of {list(RELIABILITY)}"),
+    "action_qos": ("reliable", ParameterType.PARAMETER_STRING,
+                   f"QoS of the action publisher: one of {list(ACTION_QOS)} (ros2_control subscribes reliably)"),
     "qos_depth": (1, ParameterType.PARAMETER_INTEGER, f"history depth of the observation and action topics, 1..{MAX_QOS_DEPTH}"),
     "observation_timeout_s": (0.5, ParameterType.PARAMETER_DOUBLE,
-                              "after this long without a valid observation, publish the safe action once"),
+                              "after this long without a valid observation (steady time), disarm and repeat "
+                              "the safe action"),
+    "auto_resume": (False, ParameterType.PARAMETER_BOOL,
+                    "after a timeout, serve again when observations return (false: wait for ~/enable)"),
     "on_timeout": ("zero", ParameterType.PARAMETER_STRING,
-                   "safe action: zero (clipped into the action bounds) or hold (the last action)"),
+                   "the safe action: zero (velocity / effort), hold_measured (position: the measured joint "
+                   "positions, joint_state input) or hold_last (the last action)"),
+    "action_min": ([], ParameterType.PARAMETER_DOUBLE_ARRAY,
+                   "per-joint command lower limits inside the model's bounds (empty: the model's)"),
+    "action_max": ([], ParameterType.PARAMETER_DOUBLE_ARRAY,
+                   "per-joint command upper limits inside the model's bounds (empty: the model's)"),
+    "max_action_rate": (0.0, ParameterType.PARAMETER_DOUBLE,
+                        "slew limit of policy actions in action units per second, >= 0 (0: none)"),
     "out_of_bounds": ("reject", ParameterType.PARAMETER_STRING,
                       "observations outside the model's bounds: reject (drop and count; the watchdog sends the "
                       "safe action), clip (into the bounds, OOD score 0) or allow"),
@@ -86,17 +120,23 @@ def _choice(name: str, value: str, choices) -> str:
 
 def _typed(name: str, value, ptype: int):
     """A parameter value as its declared type, accepting what users write: an integer for a double
-    (`rate_hz:=5`). Anything else is a ValueError naming the parameter."""
+    (`rate_hz:=5`), integers in a list of doubles. Anything else is a ValueError naming the parameter."""
     if ptype == ParameterType.PARAMETER_DOUBLE and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
-    expected = {ParameterType.PARAMETER_STRING: str, ParameterType.PARAMETER_DOUBLE: float,
-                ParameterType.PARAMETER_INTEGER: int, ParameterType.PARAMETER_STRING_ARRAY: list}[ptype]
-    if ptype == ParameterType.PARAMETER_STRING_ARRAY and value is not None and not isinstance(value, str):
+    if ptype in (ParameterType.PARAMETER_STRING_ARRAY, ParameterType.PARAMETER_DOUBLE_ARRAY) \
+            and value is not None and not isinstance(value, str):
         value = list(value)
-    if not isinstance(value, expected) or isinstance(value, bool):
+    expected = {ParameterType.PARAMETER_STRING: str, ParameterType.PARAMETER_DOUBLE: float,
+                ParameterType.PARAMETER_INTEGER: int, ParameterType.PARAMETER_BOOL: bool,
+                ParameterType.PARAMETER_STRING_ARRAY: list, ParameterType.PARAMETER_DOUBLE_ARRAY: list}[ptype]
+    if not isinstance(value, expected) or (isinstance(value, bool) and expected is not bool):
         raise ValueError(f"parameter {name} must be a {expected.__name__}, got {value!r}")
-    if expected is list and not all(isinstance(v, str) for v in value):
+    if ptype == ParameterType.PARAMETER_STRING_ARRAY and not all(isinstance(v, str) for v in value):
         raise ValueError(f"parameter {name} must be a list of strings, got {value!r}")
+    if ptype == ParameterType.PARAMETER_DOUBLE_ARRAY:
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            raise ValueError(f"parameter {name} must be a list of numbers, got {value!r}")
+        value = [float(v) for v in value]
     return value
 
 
@@ -108,100 +148,188 @@ def _in_range(name: str, value, low, high, open_low: bool = False):
     return value
 
 
-class PolicyNode(Node):
+class PolicyNode(LifecycleNode):
+    """States: unconfigured (parameters checked) -> inactive (model loaded, topics up, silent) ->
+    active (armed: acts on observations). Disarmed while active (by ~/enable or a timeout), it repeats
+    the safe action at the command rate."""
+
     def __init__(self):
         super().__init__("policy_node")
         try:
-            self._set_up()
+            self.p = self._read_parameters()
         except BaseException:
             # Destroy the half-built node now, before main shuts the context down: left to the garbage
             # collector, its DDS participant outlived the context, and one such process spun at full
             # CPU instead of exiting.
             self.destroy_node()
             raise
-
-    def _set_up(self) -> None:
-        p = self._declare_parameters()
-        self.mode = _choice("mode", p["mode"], MODES)
-        self.on_timeout = _choice("on_timeout", p["on_timeout"], TIMEOUT_ACTIONS)
-        self.out_of_bounds = _choice("out_of_bounds", p["out_of_bounds"], OUT_OF_BOUNDS)
-        self.timeout_s = _in_range("observation_timeout_s", p["observation_timeout_s"], 0.0, MAX_PERIOD_S, open_low=True)
-        rate_hz = _in_range("rate_hz", p["rate_hz"], 0.0, MAX_RATE_HZ, open_low=True)
-        diagnostics_period_s = _in_range("diagnostics_period_s", p["diagnostics_period_s"], 0.0, MAX_PERIOD_S,
-                                         open_low=True)
-        qos_depth = _in_range("qos_depth", p["qos_depth"], 1, MAX_QOS_DEPTH)
-        self.threads = _in_range("threads", p["threads"], 1, os.cpu_count() or 1)
-        self.seed = _in_range("seed", p["seed"], 0, 2**63 - 1)
-        self.candidates = _in_range("candidates", p["candidates"], 0, 1_000_000)
-        if not p["model_path"]:
-            raise ValueError("parameter model_path is required (an exported .onnx policy)")
-
-        self.runtime = self._load_model(p["model_path"], p["model_sha256"])
-        self._read = self._make_reader(p)
+        self.runtime: PolicyRuntime | None = None
         self.counters: Counter[str] = Counter()
         self._latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
-        self._latest: np.ndarray | None = None
-        self._last_obs_time = None
-        self._stale = False
-        self._last_action: np.ndarray | None = None
-        self._last_ood: float | None = None
-        self._outside_bounds = False
-
-        qos = keep_last_qos(p["qos_reliability"], qos_depth)
-        self.action_pub = self.create_publisher(Float64MultiArray, p["action_topic"], qos)
-        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
-        self.create_subscription(msg_type, p["observation_topic"], self._on_observation, qos)
-        if self.mode == "timer":
-            self.create_timer(1.0 / rate_hz, self._on_timer)
-        self.create_timer(min(self.timeout_s / 5.0, 0.1), self._on_watchdog)
-        self.create_timer(diagnostics_period_s, self._on_diagnostics)
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        # One lock for what the watchdog's thread shares with the others; never held during inference.
+        self._lock = threading.Lock()
+        self._active = self._armed = self._stale = self._holding = False
+        self._entities: list = []
+        self._watchdog_group = MutuallyExclusiveCallbackGroup()
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.get_logger().info(
-            f"serving {self.runtime.path} ({self.runtime.provenance['algo']}, obs {self.runtime.obs_dim}, "
-            f"act {self.runtime.act_dim}, K = {self.runtime.candidates}) in {self.mode} mode: "
-            f"{p['observation_topic']} -> {p['action_topic']}")
+        self.create_timer(self.p["diagnostics_period_s"], self._on_diagnostics)
 
-    # ------------------------------------------------------------------ set-up
-    def _declare_parameters(self) -> dict:
-        values = {}
+    # ------------------------------------------------------------------ parameters
+    def _read_parameters(self) -> dict:
+        p = {}
         for name, (default, ptype, description) in PARAMETERS.items():
             # dynamic typing: rclpy would refuse `rate_hz:=5` (an integer) with a traceback; _typed accepts
             # it as a rate and refuses what is really of the wrong type with a one-line message
             descriptor = ParameterDescriptor(type=ptype, description=description, dynamic_typing=True,
                                              read_only=name not in RUNTIME_PARAMETERS)
             value = self.declare_parameter(name, default, descriptor).value
-            values[name] = default if value is None else _typed(name, value, ptype)
-        return values
+            p[name] = default if value is None else _typed(name, value, ptype)
+        # A misspelt or retired parameter would otherwise be ignored without a word, its default serving.
+        unknown = sorted(set(self._parameter_overrides) - set(self._parameters))
+        if unknown:
+            raise ValueError(f"unknown parameter(s) {unknown}; this node takes {sorted(PARAMETERS)}")
+        for name, choices in (("mode", MODES), ("on_timeout", SAFE_ACTIONS), ("out_of_bounds", OUT_OF_BOUNDS),
+                              ("observation_type", OBSERVATION_TYPES), ("observation_qos", RELIABILITY),
+                              ("action_qos", ACTION_QOS)):
+            _choice(name, p[name], choices)
+        for name, high in (("observation_timeout_s", MAX_PERIOD_S), ("rate_hz", MAX_RATE_HZ),
+                           ("diagnostics_period_s", MAX_PERIOD_S)):
+            _in_range(name, p[name], 0.0, high, open_low=True)
+        _in_range("qos_depth", p["qos_depth"], 1, MAX_QOS_DEPTH)
+        _in_range("threads", p["threads"], 1, os.cpu_count() or 1)
+        _in_range("seed", p["seed"], 0, 2**63 - 1)
+        _in_range("candidates", p["candidates"], 0, 1_000_000)
+        _in_range("max_action_rate", p["max_action_rate"], 0.0, np.inf)
+        if not p["model_path"]:
+            raise ValueError("parameter model_path is required (an exported .onnx policy)")
+        if p["on_timeout"] == "hold_measured" and p["observation_type"] != "joint_state":
+            raise ValueError("on_timeout hold_measured needs observation_type joint_state (the measured positions)")
+        return p
 
+    # ------------------------------------------------------------------ lifecycle transitions
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        """Load and check the model (a trial inference warms it up), then the topics and services."""
+        p = self.p
+        try:
+            self.runtime = self._load_model(p["model_path"], p["model_sha256"])
+            self._read = self._make_reader()
+            self.limits = CommandLimits(self.runtime.action_low, self.runtime.action_high, p["action_min"],
+                                        p["action_max"], p["max_action_rate"])
+            if p["on_timeout"] == "hold_measured" and len(p["joint_names"]) != self.runtime.act_dim:
+                raise ValueError(f"on_timeout hold_measured: {len(p['joint_names'])} joints, the model has "
+                                 f"{self.runtime.act_dim} actions")
+        except (ModelError, ValueError) as exc:
+            self.runtime = None
+            self.get_logger().fatal(f"cannot configure: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self._reset_stream()
+        self._create_entities()
+        self.get_logger().info(
+            f"configured: {self.runtime.path} ({self.runtime.provenance['algo']}, obs {self.runtime.obs_dim}, "
+            f"act {self.runtime.act_dim}, K = {self.runtime.candidates}) in {p['mode']} mode: "
+            f"{p['observation_topic']} -> {p['action_topic']}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        with self._lock:
+            self._active = self._armed = True
+            self._stale = self._holding = False
+        self.get_logger().info("active: serving")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        self.stop_serving("deactivated")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        self._destroy_entities()
+        self.runtime = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        self.stop_serving("shutting down")
+        self._destroy_entities()
+        return TransitionCallbackReturn.SUCCESS
+
+    def stop_serving(self, why: str) -> None:
+        """Disarm and publish the safe action once (deactivate, shutdown, a stop signal)."""
+        with self._lock:
+            was_active, self._active = self._active, False
+            self._armed = self._holding = False
+            if was_active:
+                self._publish(self._safe_action())
+        if was_active:
+            self.get_logger().info(f"{why}: published the safe action ({self.p['on_timeout']})")
+
+    # ------------------------------------------------------------------ set-up
     def _load_model(self, path: str, sha256: str = "") -> PolicyRuntime:
         # The runtime checks the file against itself (metadata vs graph, a trial inference) and its sha256.
-        runtime = PolicyRuntime(path, seed=self.seed, threads=self.threads, expect_sha256=sha256 or None,
-                                out_of_bounds=self.out_of_bounds)
-        if self.candidates not in (0, runtime.candidates):
+        runtime = PolicyRuntime(path, seed=self.p["seed"], threads=self.p["threads"], expect_sha256=sha256 or None,
+                                out_of_bounds=self.p["out_of_bounds"])
+        if self.p["candidates"] not in (0, runtime.candidates):
             raise ModelError(f"model {path} samples K = {runtime.candidates} candidates per action, "
-                             f"the candidates parameter asks for {self.candidates}")
+                             f"the candidates parameter asks for {self.p['candidates']}")
         return runtime
 
-    def _make_reader(self, p: dict):
-        kind = _choice("observation_type", p["observation_type"], OBSERVATION_TYPES)
-        if kind == "float64_multi_array":
+    def _make_reader(self):
+        if self.p["observation_type"] == "float64_multi_array":
             return from_multi_array
-        reader = JointStateReader(list(p["joint_names"]), list(p["joint_state_fields"]))
+        reader = JointStateReader(list(self.p["joint_names"]), list(self.p["joint_state_fields"]))
         if reader.size != self.runtime.obs_dim:
             raise ValueError(f"{len(reader.joint_names)} joints x {len(reader.fields)} fields = {reader.size} "
                              f"values, the model observes {self.runtime.obs_dim}")
         return reader
 
+    def _create_entities(self) -> None:
+        p = self.p
+        depth = p["qos_depth"]
+        self.action_pub = self.create_publisher(
+            Float64MultiArray, p["action_topic"], keep_last_qos(p["action_qos"], depth, "action_qos"),
+            event_callbacks=PublisherEventCallbacks(incompatible_qos=self._on_incompatible_qos("action")))
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
+        subscription = self.create_subscription(
+            msg_type, p["observation_topic"], self._on_observation,
+            keep_last_qos(p["observation_qos"], depth, "observation_qos"),
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos("observation")))
+        self._entities = [self.action_pub, self.diagnostics_pub, subscription]
+        if p["mode"] == "timer":
+            self._entities.append(self.create_timer(1.0 / p["rate_hz"], self._on_timer))
+        tick = min(p["observation_timeout_s"] / 5.0, WATCHDOG_TICK_S)
+        self._entities += [
+            self.create_timer(tick, self._on_watchdog, callback_group=self._watchdog_group, clock=self._steady),
+            self.create_service(SetBool, "~/enable", self._on_enable),
+            self.create_service(Trigger, "~/reset", self._on_reset)]
+
+    def _destroy_entities(self) -> None:
+        for entity in self._entities:
+            destroy = {"Publisher": self.destroy_publisher, "Subscription": self.destroy_subscription,
+                       "Timer": self.destroy_timer, "Service": self.destroy_service}[type(entity).__name__]
+            destroy(entity)
+        self._entities = []
+
+    def _reset_stream(self) -> None:
+        """A new episode: no previous observation (the OOD pair), no last action, no pending observation."""
+        self._latest = self._last_obs_time = None
+        self._new_observation = False
+        self._last_action = self._last_action_time = None
+        self._last_ood: float | None = None
+        self._outside_bounds = False
+        self._period_s = None  # event mode: the observed input period
+        if self.runtime is not None:
+            self.runtime.reset()
+
     # ------------------------------------------------------------------ callbacks
     def _on_observation(self, msg) -> None:
         self.counters["received"] += 1
+        if self.runtime is None:
+            return
         try:
-            values = self._read(msg)
-            observation = self.runtime.validate_observation(values)
+            observation = self.runtime.validate_observation(self._read(msg))
         except (MalformedObservation, ObservationError) as exc:
             reason = ("dropped_out_of_bounds" if isinstance(exc, OutOfBoundsObservation)
-                      else "dropped_nonfinite" if "NaN" in str(exc) else "dropped_malformed")
+                      else "dropped_nonfinite" if isinstance(exc, NonFiniteObservation) else "dropped_malformed")
             self.counters[reason] += 1
             self.get_logger().warning(f"observation dropped ({self.counters[reason]} {reason} so far): {exc}",
                                       throttle_duration_sec=WARN_EVERY_S)
@@ -209,34 +337,95 @@ class PolicyNode(Node):
         self._outside_bounds = not self.runtime.in_bounds(np.atleast_2d(observation))[0]
         if self._outside_bounds:  # out_of_bounds clip or allow: served, counted, flagged
             self.counters["served_out_of_bounds"] += 1
-        self._latest, self._last_obs_time = observation, self.get_clock().now()
-        if self._stale:
-            self._stale = False
-            self.get_logger().info("observations resumed")
-        if self.mode == "event":
+        now = self._steady.now()
+        with self._lock:
+            if self._last_obs_time is not None:
+                interval = (now - self._last_obs_time).nanoseconds * 1e-9
+                self._period_s = interval if self._period_s is None else \
+                    (1 - RATE_SMOOTHING) * self._period_s + RATE_SMOOTHING * interval
+            self._latest, self._last_obs_time, self._new_observation = observation, now, True
+            if self._stale:
+                self._stale = False
+                if self.p["auto_resume"]:
+                    self._armed = True
+                self.get_logger().info("observations resumed" + ("" if self._armed else ": disarmed until ~/enable"))
+            serving = self._active and self._armed
+        if serving and self.p["mode"] == "event":
             self._act(observation)
 
     def _on_timer(self) -> None:
-        if self._latest is not None and not self._stale:
-            self._act(self._latest)
+        with self._lock:
+            ready = self._active and self._armed and not self._stale and self._latest is not None
+            fresh, self._new_observation = self._new_observation, False
+            observation = self._latest
+        if not ready:
+            return
+        if fresh or self.p["resample"]:
+            self._act(observation)
+        elif self._last_action is not None:  # no new observation: the same command again, not new noise
+            with self._lock:
+                if self._active and self._armed and not self._stale:
+                    self._publish(self._last_action, safe=False)
 
     def _on_watchdog(self) -> None:
-        if self._stale or self._last_obs_time is None:
-            return
-        age_s = (self.get_clock().now() - self._last_obs_time).nanoseconds * 1e-9
-        if age_s > self.timeout_s:
-            self._stale = True
-            self.counters["timeouts"] += 1
-            self.runtime.reset()  # the next observation starts a new stream for the OOD pair
-            self._publish(self._safe_action())
-            self.get_logger().warning(f"no valid observation for {age_s:.2f} s: published the safe action "
-                                      f"({self.on_timeout}) once; silent until observations return")
+        """On steady time, in its own callback group: the timeout, then the safe action at the command rate."""
+        now = self._steady.now()
+        with self._lock:
+            if not self._active or self._last_obs_time is None and not self._holding:
+                return
+            age_s = (now - self._last_obs_time).nanoseconds * 1e-9 if self._last_obs_time is not None else 0.0
+            if not self._stale and self._last_obs_time is not None and age_s > self.p["observation_timeout_s"]:
+                self._stale, self._holding = True, True
+                if not self.p["auto_resume"]:
+                    self._armed = False
+                self.counters["timeouts"] += 1
+                self.runtime.reset()  # the next observation starts a new stream for the OOD pair
+                self._publish(self._safe_action())
+                self.get_logger().warning(
+                    f"no valid observation for {age_s:.2f} s: repeating the safe action ({self.p['on_timeout']}) "
+                    + ("until observations return" if self.p["auto_resume"] else "until ~/enable arms the node"))
+            elif self._holding and self._last_action_time is not None and \
+                    (now - self._last_action_time).nanoseconds * 1e-9 >= self._command_period_s():
+                self._publish(self._safe_action())
+
+    def _on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        with self._lock:
+            if not self._active:
+                response.success, response.message = False, "not active: activate the node first"
+                return response
+            self._armed = bool(request.data)
+            if not self._armed:
+                self._holding = True
+                self._publish(self._safe_action())
+            elif not self._stale:
+                self._holding = False
+        self.counters["enabled" if request.data else "disabled"] += 1
+        response.success, response.message = True, "armed" if request.data else "disarmed: repeating the safe action"
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        with self._lock:
+            self._reset_stream()
+        self.counters["resets"] += 1
+        response.success, response.message = True, "new episode: previous observation and action forgotten"
+        return response
+
+    def _on_incompatible_qos(self, which: str):
+        def log(event) -> None:
+            self.counters[f"incompatible_qos_{which}"] += 1
+            self.get_logger().error(f"{which} topic: a peer's QoS is incompatible (policy {event.last_policy_kind}); "
+                                    f"it will not match. Set {which}_qos to match it", throttle_duration_sec=WARN_EVERY_S)
+        return log
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """A new model_path (and model_sha256, set together to change a pinned model) is loaded, checked
         against itself and against the serving model, and swapped in only if all of that holds."""
         changed = {p.name: p.value for p in params if p.name in RUNTIME_PARAMETERS}
         if not changed:
+            return SetParametersResult(successful=True)
+        if self.runtime is None:  # not configured: configure loads whatever is set
+            self.p.update(changed)
             return SetParametersResult(successful=True)
         path = changed.get("model_path", str(self.runtime.path))
         sha256 = changed.get("model_sha256", self.get_parameter("model_sha256").value)
@@ -252,33 +441,42 @@ class PolicyNode(Node):
             self.get_logger().error(f"model {path} refused, still serving {self.runtime.path}: {reason}")
             return SetParametersResult(successful=False, reason=reason)
         self.runtime = candidate  # one reference swap: the next callback uses the new model
+        self.p.update(model_path=path, model_sha256=sha256)
         self.counters["reloads"] += 1
         self.get_logger().info(f"now serving {candidate.path} ({candidate.provenance})")
         return SetParametersResult(successful=True)
 
     def _on_diagnostics(self) -> None:
+        if self.runtime is None or not self._entities:
+            return
         level, message = DiagnosticStatus.OK, "serving"
-        if self._last_obs_time is None:
-            message = "waiting for observations"
         threshold = self.runtime.ood_threshold
+        if not self._active:
+            message = "inactive: not serving"
+        elif self._last_obs_time is None:
+            message = "waiting for observations"
         if threshold is not None and self._last_ood is not None and not self._last_ood >= threshold:  # NaN too
             level, message = DiagnosticStatus.WARN, f"out of distribution: D = {self._last_ood:.3g} < {threshold:.3g}"
         if self._outside_bounds:
-            level, message = DiagnosticStatus.WARN, f"observation outside the model's bounds ({self.out_of_bounds})"
+            level, message = DiagnosticStatus.WARN, f"observation outside the model's bounds ({self.p['out_of_bounds']})"
+        if self._active and not self._armed:
+            level, message = DiagnosticStatus.WARN, "disarmed: repeating the safe action until ~/enable"
         if self._stale:
-            level, message = DiagnosticStatus.WARN, f"no observation for more than {self.timeout_s} s"
+            level, message = DiagnosticStatus.WARN, f"no observation for more than {self.p['observation_timeout_s']} s"
         latency = np.percentile(self._latency_us, [50, 99]) if self._latency_us else (float("nan"),) * 2
         values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
                   **{k: str(self.counters[k]) for k in ("received", "processed", "dropped_malformed",
                                                         "dropped_nonfinite", "dropped_out_of_bounds",
-                                                        "served_out_of_bounds",
+                                                        "served_out_of_bounds", "safe_actions",
                                                         "nonfinite_actions", "inference_errors", "timeouts",
-                                                        "reloads", "reloads_refused")},
+                                                        "reloads", "reloads_refused", "resets",
+                                                        "incompatible_qos_observation", "incompatible_qos_action")},
+                  "armed": str(self._active and self._armed).lower(),
                   "ood_score": "" if self._last_ood is None else f"{self._last_ood:.6g}",
                   "ood_threshold": "" if threshold is None else f"{threshold:.6g}",
-                  "model_path": str(self.runtime.path), "mode": self.mode, "out_of_bounds": self.out_of_bounds,
+                  "model_path": str(self.runtime.path), "mode": self.p["mode"], "out_of_bounds": self.p["out_of_bounds"],
                   **{f"model.{k}": v for k, v in self.runtime.provenance.items()}}
-        status = DiagnosticStatus(level=level, name=f"{self.get_name()}: policy", message=message,
+        status = DiagnosticStatus(level=level, name=f"{self.get_fully_qualified_name()}: policy", message=message,
                                   hardware_id=self.runtime.provenance["checkpoint_sha256"][:16],
                                   values=[KeyValue(key=k, value=v) for k, v in values.items()])
         header = Header(stamp=self.get_clock().now().to_msg())
@@ -286,15 +484,18 @@ class PolicyNode(Node):
 
     # ------------------------------------------------------------------ acting
     def _act(self, observation: np.ndarray) -> None:
+        runtime = self.runtime  # a reload may swap it meanwhile: this inference finishes on this one
         start = time.perf_counter()
         try:
-            out = self.runtime.act(observation)
+            out = runtime.act(observation)
         except Exception as exc:  # onnxruntime's own types, or anything else: the robot gets the safe action
             self.counters["inference_errors"] += 1
-            self.runtime.reset()
-            self._publish(self._safe_action())
+            runtime.reset()
+            with self._lock:
+                if self._active:
+                    self._publish(self._safe_action())
             self.get_logger().error(f"inference failed ({self.counters['inference_errors']} so far), published the "
-                                    f"safe action ({self.on_timeout}): {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+                                    f"safe action ({self.p['on_timeout']}): {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
                                     throttle_duration_sec=WARN_EVERY_S)
             return
         self._latency_us.append((time.perf_counter() - start) * 1e6)
@@ -304,17 +505,32 @@ class PolicyNode(Node):
             self.get_logger().error("the model returned a non-finite action: not published",
                                     throttle_duration_sec=WARN_EVERY_S)
             return
-        self._publish(out.action)
+        with self._lock:
+            if not (self._active and self._armed and not self._stale):
+                return  # disarmed while it inferred (a timeout, ~/enable false, a stop): not sent
+            now = self._steady.now()
+            dt_s = None if self._last_action_time is None else (now - self._last_action_time).nanoseconds * 1e-9
+            self._holding = False
+            self._publish(self.limits.shape(out.action, self._last_action, dt_s), safe=False)
         self.counters["processed"] += 1
 
-    def _safe_action(self) -> np.ndarray:
-        if self.on_timeout == "hold" and self._last_action is not None:
-            return self._last_action
-        return np.clip(np.zeros(self.runtime.act_dim), self.runtime.action_low, self.runtime.action_high)
+    def _command_period_s(self) -> float:
+        """How often the safe action repeats: the timer's period, or the observed input period (event mode)."""
+        if self.p["mode"] == "timer":
+            return 1.0 / self.p["rate_hz"]
+        period = self._period_s or self.p["observation_timeout_s"] / 5.0
+        return float(np.clip(period, 1.0 / MAX_RATE_HZ, self.p["observation_timeout_s"]))
 
-    def _publish(self, action: np.ndarray) -> None:
+    def _safe_action(self) -> np.ndarray:
+        measured = getattr(self._read, "measured_positions", None)
+        return safe_action(self.p["on_timeout"], self.limits, self._last_action, measured)
+
+    def _publish(self, action: np.ndarray, safe: bool = True) -> None:
+        """Called with the lock held."""
         action = np.asarray(action, dtype=np.float64)
-        self._last_action = action
+        self._last_action, self._last_action_time = action, self._steady.now()
+        if safe:
+            self.counters["safe_actions"] += 1
         self.action_pub.publish(Float64MultiArray(data=action.tolist()))
 
 
@@ -330,7 +546,11 @@ def main(args=None) -> int:
     # destroyed and the context shut down on this thread, between callbacks.
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in STOP_SIGNALS}
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # rcl's parser refuses the --ros-args (a list of mixed types, ...)
+        rclpy.logging.get_logger("policy_node").fatal(f"cannot start: bad --ros-args: {str(exc).splitlines()[0]}")
+        return 1
     node = None
     try:
         if stop.is_set():
@@ -340,10 +560,19 @@ def main(args=None) -> int:
         except (ModelError, ValueError) as exc:
             rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {exc}")
             return 1
-        executor = SingleThreadedExecutor()
+        if node.p["autostart"]:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                node.destroy_node()  # on_configure logged why, as FATAL: nothing more to say
+                node = None
+                return 1
+            node.trigger_activate()
+        # Two threads: the watchdog's callback group runs beside inference, never behind it.
+        executor = MultiThreadedExecutor(num_threads=2)
         executor.add_node(node)
         while not stop.is_set():
             executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+        node.stop_serving("stopped by a signal")
+        executor.shutdown(timeout_sec=SHUTDOWN_GRACE_S / 2)
     finally:
         # DDS teardown has been seen to hang (README, "Known issue"): a stop must still end the process.
         # The timer exits 0 after the grace period; should the hang hold the GIL, so that no Python
