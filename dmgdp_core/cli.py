@@ -183,6 +183,16 @@ def _bench_closed_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _combine_datasets(args: argparse.Namespace) -> int:
+    from .collect import combine
+
+    summary = combine(args.dataset_id, args.sources, args.root)
+    print(f"combined {summary['dataset_id']}: {summary['transitions']} transitions in {summary['episodes']} episodes "
+          "from " + ", ".join(f"{s['dataset_id']} ({s['transitions']}, return {s['return_mean']:.1f})" for s in summary["sources"]))
+    print(json.dumps(summary))
+    return 0
+
+
 def _collect(args: argparse.Namespace) -> int:
     from .collect import collect
 
@@ -298,6 +308,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-episode-steps", type=int)
     p.add_argument("--root", help="datasets folder (default: MINARI_DATASETS_PATH)")
     p.set_defaults(func=_collect)
+
+    p = sub.add_parser("combine-datasets", help="one Minari dataset from the episodes of several (a mixture)")
+    p.add_argument("--dataset-id", required=True, help="Minari id of the new dataset")
+    p.add_argument("sources", nargs="+", help="Minari ids of the datasets to combine (same environment)")
+    p.add_argument("--root", help="datasets folder (default: MINARI_DATASETS_PATH)")
+    p.set_defaults(func=_combine_datasets)
 
     p = sub.add_parser("closed-loop", help="policy node + MuJoCo bridge as two processes over ROS 2 topics")
     p.add_argument("--model", required=True, help="exported .onnx policy")

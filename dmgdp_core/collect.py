@@ -98,3 +98,24 @@ def collect(env_id: str, dataset_id: str, steps: int, model: str | None = None, 
     if ref:
         summary["normalized_score_mean"] = normalized_score(summary["return_mean"], ref)
     return summary
+
+
+def combine(dataset_id: str, sources: list[str], root: str | os.PathLike | None = None) -> dict:
+    """`dmgdp combine-datasets`: one Minari dataset holding every episode of `sources` (same environment),
+    e.g. a mixture of a good and a poor policy's data. Returns each source's share and return."""
+    import minari
+
+    if len(sources) < 2:
+        raise ValueError("combine-datasets needs at least two source datasets")
+    with _datasets_root(root):
+        if dataset_id in minari.list_local_datasets():
+            raise FileExistsError(f"dataset {dataset_id} already exists under {os.environ.get('MINARI_DATASETS_PATH')}")
+        loaded = [minari.load_dataset(source) for source in sources]
+        envs = {d.spec.env_spec.id if d.spec.env_spec else None for d in loaded}
+        if len(envs) != 1:
+            raise ValueError(f"the sources come from different environments: {sorted(map(str, envs))}")
+        combined = minari.combine_datasets(loaded, new_dataset_id=dataset_id)
+    parts = [{"dataset_id": d.spec.dataset_id, "episodes": d.total_episodes, "transitions": int(d.total_steps),
+              "return_mean": float(np.mean([np.sum(ep.rewards) for ep in d.iterate_episodes()]))} for d in loaded]
+    return {"dataset_id": dataset_id, "episodes": combined.total_episodes, "transitions": int(combined.total_steps),
+            "sources": parts}

@@ -32,3 +32,23 @@ def test_collect_refuses_a_model_made_for_another_environment(hopper_model, tmp_
     random = run_cli("collect", "--env", "HalfCheetah-v5", "--dataset-id", "mine/cheetah/random-v0", "--steps", "50",
                      "--max-episode-steps", "25", "--root", str(tmp_path))
     assert json.loads(random.stdout.strip().splitlines()[-1])["policy"] == "random actions"
+
+
+def test_combine_datasets_makes_one_mixture_the_trainer_can_load(tmp_path, monkeypatch):
+    root = tmp_path / "minari"
+    for name, seed in (("a", 1), ("b", 2)):
+        run_cli("collect", "--env", "Hopper-v5", "--dataset-id", f"mine/hopper/{name}-v0", "--steps", "40",
+                "--max-episode-steps", "20", "--seed", str(seed), "--root", str(root))
+    out = run_cli("combine-datasets", "--dataset-id", "mine/hopper/mix-v0", "mine/hopper/a-v0", "mine/hopper/b-v0",
+                  "--root", str(root))
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert summary["transitions"] == sum(s["transitions"] for s in summary["sources"])
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    transitions, info = load_dataset("mine/hopper/mix-v0")
+    assert info.env_id == "Hopper-v5" and info.transitions == summary["transitions"]
+    assert info.episodes == sum(s["episodes"] for s in summary["sources"])
+    run_cli("collect", "--env", "HalfCheetah-v5", "--dataset-id", "mine/cheetah/c-v0", "--steps", "20",
+            "--max-episode-steps", "20", "--root", str(root))
+    mixed = run_cli("combine-datasets", "--dataset-id", "mine/x/y-v0", "mine/hopper/a-v0", "mine/cheetah/c-v0",
+                    "--root", str(root), check=False)
+    assert mixed.returncode == 2 and "different environments" in mixed.stderr
