@@ -78,7 +78,8 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                   "-p", f"episodes:={episodes}", "-p", f"seed:={seed}",
                   "-p", f"max_episode_steps:={max_episode_steps or runtime.max_episode_steps or 0}",
                   "-p", f"summary_path:={summary_path}", "-p", f"action_timeout_s:={action_timeout_s}",
-                  "-p", f"ref_scores:=[{','.join(str(float(v)) for v in ref)}]"]
+                  "-p", f"ref_scores:=[{','.join(str(float(v)) for v in ref)}]",
+                  "-p", "policy_reset_service:=/policy_node/reset"]  # a new episode for the node too
     if rate_hz is not None:  # else the bridge steps at the environment's control rate
         bridge_cmd += ["-p", f"realtime_rate_hz:={float(rate_hz)}"]
     if record:  # rcl cannot parse an empty `-p name:=`

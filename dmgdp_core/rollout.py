@@ -41,6 +41,8 @@ def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
     try:
         for k in range(episodes):
             obs, _ = env.reset(seed=seed + k)
+            if hasattr(policy, "reset"):  # a new episode: e.g. the runtime's OOD pair starts again
+                policy.reset()
             total, steps, done = 0.0, 0, False
             while not done:
                 obs, reward, terminated, truncated, _ = env.step(policy(obs))
@@ -63,6 +65,9 @@ class OnnxPolicy:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         return self.runtime.act(obs).action.astype(np.float64)
+
+    def reset(self) -> None:
+        self.runtime.reset()
 
 
 def evaluate_model(path: str, episodes: int = 10, seed: int = 100, env_id: str | None = None,

@@ -28,6 +28,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import Trigger
 
 from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos, wait_for_peer
 from dmgdp_core.scores import normalized_score, reference_scores
@@ -53,6 +54,8 @@ PARAMETERS = {
     "ref_scores": ([0.0], "[random, expert] returns for the normalised score; one value: the D4RL table"),
     "record_path": ("", "render episode 0 offscreen into this .mp4 or .gif (MUJOCO_GL=egl or osmesa)"),
     "record_size": ([480, 360], "width and height of the recording"),
+    "policy_reset_service": ("", "std_srvs/Trigger called before every episode, e.g. /policy_node/reset "
+                                 "(the policy starts a new episode); empty: none"),
 }
 
 
@@ -80,6 +83,7 @@ class BridgeNode(Node):
         self.summary_pub = self.create_publisher(String, p["summary_topic"], 10)
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
         self.summary_file = open(p["summary_path"], "a") if p["summary_path"] else None
+        self.reset_client = self.create_client(Trigger, p["policy_reset_service"]) if p["policy_reset_service"] else None
 
         self._fresh: np.ndarray | None = None  # the valid action received since the last observation
         self._fresh_at = 0.0
@@ -133,6 +137,18 @@ class BridgeNode(Node):
                                 f"after {self.p['discovery_timeout_s']} s")
 
     # ------------------------------------------------------------------ episodes
+    def reset_policy(self) -> None:
+        """Tell the policy that a new episode starts (its OOD pair and last action are forgotten)."""
+        if self.reset_client is None:
+            return
+        timeout = self.p["discovery_timeout_s"]
+        if not self.reset_client.wait_for_service(timeout_sec=timeout):
+            raise EpisodeFailed(f"no service {self.p['policy_reset_service']} after {timeout} s")
+        future = self.reset_client.call_async(Trigger.Request())
+        rclpy.spin_until_future_complete(self, future, timeout_sec=self.p["action_timeout_s"])
+        if not (future.done() and future.result().success):
+            raise EpisodeFailed(f"{self.p['policy_reset_service']} did not confirm the reset")
+
     def run_episode(self, episode: int) -> dict:
         seed = self.p["seed"] + episode
         obs, _ = self.env.reset(seed=seed)
@@ -200,6 +216,11 @@ class BridgeNode(Node):
         except EpisodeFailed as exc:
             failure = str(exc)
         for k in range(self.p["episodes"] if failure is None else 0):
+            try:
+                self.reset_policy()
+            except EpisodeFailed as exc:
+                failure = str(exc)
+                break
             summary = self.run_episode(k)
             episodes.append(summary)
             steps, wall = steps + summary["length"], wall + summary["wall_s"]
