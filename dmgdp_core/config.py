@@ -77,15 +77,22 @@ class TrainConfig:
     # --- optimisation ---
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
-    disc_lr: float = 3e-5  # the authors' public code; a fast discriminator saturates D
-    lr_decay: bool = True  # cosine decay of actor and critic lr over `steps` (Diffusion-QL)
+    # D at the actor's pace (the public code's 3e-5 left D(fake) above D(real) with the paper's
+    # other terms; reports/tuning-cpu-small, tuning rounds 1-3)
+    disc_lr: float = 3e-4
+    # Cosine decay of actor and critic lr over `steps`, or constant: constant scored higher for both
+    # algorithms (+12 and +17 on halfcheetah-medium, reports/tuning-3-cpu-small). A cosine whose
+    # T_max is the run length stops learning over a short run's last quarter.
+    lr_decay: bool = False
     grad_clip: float = 9.0  # max gradient norm of actor and critics; 0 disables
     discount: float = 0.99
     tau: float = 0.005  # soft target update of the critics (rho = 1 - tau in Alg. 1)
     ema_decay: float = 0.995  # target (EMA) actor
     ema_start: int = 1000  # before this step the target actor copies the actor
     ema_every: int = 5
-    policy_delay: int = 2  # d: actor updated every d steps (Alg. 1); official Diffusion-QL uses 1
+    # d: actor updated every d steps (Alg. 1 uses 2); official Diffusion-QL updates it every step,
+    # which gained 5-7 points for both algorithms at equal steps (reports/tuning-cpu-small)
+    policy_delay: int = 1
     # The Q term of Eq. 17: "paper", -Q_1(s, pi(s)) / E|Q_1(s, a)| (alpha over the data's pairs, as
     # TD3+BC); "diffusion_ql", the official code's -Q_i(s, pi(s)) / E|Q_j(s, pi(s))|, i random, j the other
     q_term: str = "paper"
@@ -103,8 +110,12 @@ class TrainConfig:
     # --- DMGDP terms ---
     lam: float = 1.0  # lambda: weight of the BC / diffusion loss in Eq. 17
     eta: float = 1.0  # Diffusion-QL's eta: weight of the Q term (its per-task presets set this, not lam)
-    gp_weight: float = 10.0  # mu, WGAN-GP gradient penalty (Eq. 18)
-    score_weight: float = 1.0  # weight of S_D in Eq. 17 (1 in the paper)
+    # mu, WGAN-GP gradient penalty (Eq. 18): 10 in WGAN-GP, 0.5 in the public code. Through D's Sigmoid
+    # the adversarial gradient is scaled by at most 0.25 and the penalty is not: 1 keeps D learning.
+    gp_weight: float = 1.0
+    # weight of S_D in Eq. 17: 1 in the paper (the actor then fooled D, D(fake) > D(real)), 0.01 in
+    # the public code (D won, the ratio switched BC off); 0.1 keeps S_D a regulariser
+    score_weight: float = 0.1
     # c in S_D = -log(c - D) (Eq. 15; the paper gives no value). dS_D/dD = 1 / (c - D) is at most
     # 1 / (c - 1): with c = 1.01 that is 100, the score's gradient swamped alpha * Q, the actor fooled
     # D (D(fake) > D(real) throughout) and halfcheetah-medium collapsed to a score of -0.5 at 25k steps
@@ -112,10 +123,12 @@ class TrainConfig:
     score_c: float = 2.0
     disc_steps: int = 1  # D updates per iteration on the iteration's batch (WGAN-GP uses 5)
     d_min: float = 1e-3  # D(s, a) floor in the confidence ratio's denominator
-    # Eq. 14: "sample", the paper's per-sample ratio, or "batch", a ratio of batch means (public code)
-    confidence: str = "sample"
-    confidence_min: float = 0.0  # the ratio's floor: a D that wins cannot switch the BC term off
-    confidence_max: float = 10.0  # the ratio's cap
+    # Eq. 14: "sample", the paper's per-sample ratio, or "batch", a ratio of batch means (public code).
+    # Bounded to [0.5, 2]: a D that wins cannot switch the BC term off, one that is fooled cannot
+    # more than double it (reports/tuning-3-cpu-small: the ratio sat at its floor; read its notes).
+    confidence: str = "batch"
+    confidence_min: float = 0.5
+    confidence_max: float = 2.0
 
     # --- evaluation, logging, checkpoints ---
     eval_every: int = 50_000  # 0 disables periodic evaluation

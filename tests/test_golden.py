@@ -26,7 +26,11 @@ TOLERANCE = 1e-4  # float32 kernels differ by CPU at the 1e-6 level; a maths cha
 
 def _agent(algo: str) -> tuple[Agent, ReplayBuffer]:
     torch.manual_seed(0)
-    config = TrainConfig(algo=algo, hidden_dim=32, disc_hidden=(32, 24), batch_size=32, steps=10, ema_start=1)
+    # The terms pinned to the paper's literal form (the defaults before issue 13's tuning), so that a change
+    # of the defaults does not move these figures: they guard the maths, not the choice of settings.
+    config = TrainConfig(algo=algo, hidden_dim=32, disc_hidden=(32, 24), batch_size=32, steps=10, ema_start=1,
+                         policy_delay=2, lr_decay=True, disc_lr=3e-5, gp_weight=10.0, score_weight=1.0,
+                         confidence="sample", confidence_min=0.0, confidence_max=10.0)
     t = synthetic_transitions(5, 2, size=500, episode_len=50)
     return Agent(config, 5, 2), ReplayBuffer(t, Normalizer.fit(t.observations))
 
