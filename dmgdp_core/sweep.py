@@ -100,12 +100,13 @@ class SweepConfig:
             raise ValueError(f"sweep {self.name}: needs datasets, algos or variants, seeds and steps > 0")
 
     def trials(self) -> list[dict[str, Any]]:
-        """Every grid point: dataset x algo (or variant) x seed x the `grid` hyperparameters."""
+        """Every grid point: dataset x seed x algo (or variant) x the `grid` hyperparameters. Seeds before
+        columns, so that workers taking the trials in order finish comparable pairs first."""
         keys = sorted(self.grid)
         columns = [(label, dict(v)) for label, v in self.variants.items()] or [(a, {"algo": a}) for a in self.algos]
         points = []
-        for dataset, (label, variant), seed, *values in itertools.product(
-                self.datasets, columns, self.seeds, *(self.grid[k] for k in keys)):
+        for dataset, seed, (label, variant), *values in itertools.product(
+                self.datasets, self.seeds, columns, *(self.grid[k] for k in keys)):
             overrides = {k: v for k, v in variant.items() if k != "algo"}
             points.append({"dataset": dataset, "algo": variant["algo"], "label": label, "variant": overrides, "seed": seed,
                            "hparams": dict(zip(keys, values))})
