@@ -75,6 +75,8 @@ def test_a_stop_signal_sends_the_safe_action_before_the_node_exits(start, node_m
     node.proc.send_signal(signal.SIGTERM)
     assert spin_until(probe.node, lambda: len(probe.actions) == 2, 10.0), node.log()
     np.testing.assert_array_equal(probe.actions[-1], ZERO)
+    node.proc.send_signal(signal.SIGINT)  # a second signal during teardown changes nothing
+    assert node.proc.wait(15) == 0, node.log()
 
 
 def test_an_incompatible_action_qos_is_reported(ros, node_env, node_models, tmp_path):
@@ -85,6 +87,67 @@ def test_an_incompatible_action_qos_is_reported(ros, node_env, node_models, tmp_
         status = probe.status_where(lambda v: int(v["incompatible_qos_action"]) > 0, timeout=30.0)
         assert status["incompatible_qos_observation"] == "0"
         assert "incompatible" in node.log()
+    finally:
+        probe.close()
+        assert node.stop(signal.SIGINT) == 0, node.log()
+
+
+def test_policy_info_matches_each_action_to_its_stamped_observation(start, node_models):
+    from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+
+    from export.runtime import PolicyRuntime
+
+    joints = [f"joint{i}" for i in range(7)]
+    node, probe = start(joint_state=True, model_path=node_models["k1"], observation_type="joint_state",
+                        joint_names=joints, joint_state_fields=["position"], publish_info=True, seed=5)
+    infos = []
+    probe.node.create_subscription(DiagnosticArray, "/policy_node/policy_info", infos.append, 10)
+    reference = PolicyRuntime(node_models["k1"], seed=5)
+    for k in (1, 2):
+        stamp = Time(sec=100 + k, nanosec=7)
+        msg = JointState(name=joints, position=(OBS * k / 2).tolist())
+        msg.header.stamp = stamp
+        probe.request(msg)
+        expected = reference.act(OBS * k / 2)
+        assert spin_until(probe.node, lambda: len(infos) == k, 5.0)
+        info = infos[-1]
+        values = {kv.key: kv.value for kv in info.status[0].values}
+        assert (info.header.stamp.sec, info.header.stamp.nanosec) == (100 + k, 7)
+        assert values["observation_sequence"] == str(k)
+        assert float(values["q_value"]) == pytest.approx(float(expected.q_value), rel=1e-5, abs=1e-6)
+        assert float(values["ood_score"]) == pytest.approx(float(expected.ood_score), rel=1e-5)
+        assert values["model_sha256"] == reference.sha256 and float(values["inference_us"]) > 0
+
+
+def test_joint_trajectory_actions_and_the_hold_measured_safe_action(ros, node_env, node_models, tmp_path):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from trajectory_msgs.msg import JointTrajectory
+
+    obs_joints = [f"joint{i}" for i in range(7)]
+    commanded = ["joint0", "joint1", "joint2"]  # the tiny models have 3 actions
+    node = NodeProcess("policy_node", params(model_path=node_models["k1"], observation_type="joint_state",
+                                             joint_names=obs_joints, joint_state_fields=["position"],
+                                             action_type="joint_trajectory", action_joint_names=commanded,
+                                             action_topic="trajectory", observation_timeout_s=0.3,
+                                             on_timeout="hold_measured"), tmp_path / "node.log", env=node_env)
+    probe = Probe(joint_state=True)
+    trajectories = []
+    sub = probe.node.create_subscription(JointTrajectory, "trajectory", trajectories.append,
+                                         QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        assert spin_until(probe.node, lambda: sub.get_publisher_count() > 0 and probe.obs_pub.get_subscription_count() > 0,
+                          30.0), node.log()
+        positions = np.array([0.3, -0.2, 0.1, 0.0, 0.0, 0.0, 0.0])
+        probe.send(JointState(name=obs_joints, position=positions.tolist()))
+        assert spin_until(probe.node, lambda: len(trajectories) >= 3, 10.0), node.log()  # the action, then safe ones
+        first = trajectories[0]
+        assert list(first.joint_names) == commanded and len(first.points) == 1
+        assert first.points[0].time_from_start.nanosec > 0 or first.points[0].time_from_start.sec > 0
+        # hold_measured: the commanded joints' measured positions, clipped into the bounds [-2,-1,0]..[2,1,1]
+        np.testing.assert_allclose(trajectories[-1].points[0].positions, [0.3, -0.2, 0.1])
     finally:
         probe.close()
         assert node.stop(signal.SIGINT) == 0, node.log()

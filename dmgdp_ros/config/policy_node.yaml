@@ -11,6 +11,9 @@
     observation_type: float64_multi_array   # or joint_state
     joint_names: []                 # joint_state only: the order the model expects
     joint_state_fields: [position, velocity]
+    action_type: float64_multi_array   # or joint_trajectory (joint_trajectory_controller)
+    action_joint_names: []          # joint_trajectory: the commanded joints (empty: joint_names)
+    publish_info: false             # ~/policy_info per action: observation stamp, Q, OOD score, timing
     mode: event                     # event: one action per observation; timer: rate_hz on new observations
     rate_hz: 50.0
     resample: false                 # timer mode: true infers again at every tick (new noise)

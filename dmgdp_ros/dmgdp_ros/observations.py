@@ -22,7 +22,7 @@ class JointStateReader:
     The joint order is the model's (the `joint_names` parameter), not the message's: drivers publish
     joints in whatever order they like, so every message is reindexed by name."""
 
-    def __init__(self, joint_names: list[str], fields: list[str]):
+    def __init__(self, joint_names: list[str], fields: list[str], hold_joints: list[str] | None = None):
         if not joint_names:
             raise ValueError("observation_type joint_state needs the joint_names parameter (the model's joint order)")
         unknown = [f for f in fields if f not in JOINT_STATE_FIELDS]
@@ -33,7 +33,9 @@ class JointStateReader:
             if repeated:
                 raise ValueError(f"{what} names {repeated} more than once")
         self.joint_names, self.fields = list(joint_names), list(fields)
-        self.measured_positions: np.ndarray | None = None  # the last valid message's positions, model order
+        # the commanded joints, whose measured positions a hold_measured safe action sends
+        self.hold_joints = list(hold_joints if hold_joints is not None else joint_names)
+        self.measured_positions: np.ndarray | None = None  # the last message's, in hold_joints order
 
     @property
     def size(self) -> int:
@@ -54,8 +56,8 @@ class JointStateReader:
             if len(values) != len(msg.name):
                 raise MalformedObservation(f"joint_state has {len(msg.name)} names but {len(values)} {field} values")
             parts.append(np.asarray(values, dtype=np.float64)[rows])
-        if len(msg.position) == len(msg.name):
-            positions = np.asarray(msg.position, dtype=np.float64)[rows]
+        if len(msg.position) == len(msg.name) and all(j in index for j in self.hold_joints):
+            positions = np.asarray(msg.position, dtype=np.float64)[[index[j] for j in self.hold_joints]]
             if np.isfinite(positions).all():
                 self.measured_positions = positions
         return np.concatenate(parts)

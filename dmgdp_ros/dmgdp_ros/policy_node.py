@@ -34,6 +34,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
@@ -41,6 +42,7 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from dmgdp_core.dds import RELIABILITY, WARN_EVERY_S, keep_last_qos
 from export.runtime import (OUT_OF_BOUNDS, ModelError, NonFiniteObservation, ObservationError, OutOfBoundsObservation,
@@ -50,6 +52,7 @@ from .observations import OBSERVATION_TYPES, JointStateReader, MalformedObservat
 from .safety import SAFE_ACTIONS, CommandLimits, safe_action
 
 MODES = ("event", "timer")
+ACTION_TYPES = ("float64_multi_array", "joint_trajectory")
 ACTION_QOS = ("reliable", "best_effort")
 MAX_RATE_HZ = 10_000.0
 MAX_QOS_DEPTH = 1000
@@ -75,6 +78,14 @@ PARAMETERS = {
                     "joint_state only: the joints in the order the model expects"),
     "joint_state_fields": (["position", "velocity"], ParameterType.PARAMETER_STRING_ARRAY,
                            "joint_state only: which fields, concatenated in this order"),
+    "action_type": ("float64_multi_array", ParameterType.PARAMETER_STRING,
+                    "float64_multi_array (forward_command_controller) or joint_trajectory (joint_trajectory_controller: "
+                    "one point, time_from_start one command period, so that its cmd_timeout applies)"),
+    "action_joint_names": ([], ParameterType.PARAMETER_STRING_ARRAY,
+                           "joint_trajectory: the commanded joints in the model's action order (empty: joint_names)"),
+    "publish_info": (False, ParameterType.PARAMETER_BOOL,
+                     "publish ~/policy_info (diagnostic_msgs/DiagnosticArray) per action: the observation's stamp "
+                     "and sequence number, Q value, OOD score, inference time, model sha256"),
     "mode": ("event", ParameterType.PARAMETER_STRING,
              "event: one action per observation; timer: act at rate_hz on the latest new observation"),
     "rate_hz": (50.0, ParameterType.PARAMETER_DOUBLE, f"timer mode: actions per second, in (0, {MAX_RATE_HZ:g}]"),
@@ -189,7 +200,7 @@ class PolicyNode(LifecycleNode):
         unknown = sorted(set(self._parameter_overrides) - set(self._parameters))
         if unknown:
             raise ValueError(f"unknown parameter(s) {unknown}; this node takes {sorted(PARAMETERS)}")
-        for name, choices in (("mode", MODES), ("on_timeout", SAFE_ACTIONS), ("out_of_bounds", OUT_OF_BOUNDS),
+        for name, choices in (("mode", MODES), ("action_type", ACTION_TYPES), ("on_timeout", SAFE_ACTIONS), ("out_of_bounds", OUT_OF_BOUNDS),
                               ("observation_type", OBSERVATION_TYPES), ("observation_qos", RELIABILITY),
                               ("action_qos", ACTION_QOS)):
             _choice(name, p[name], choices)
@@ -203,6 +214,8 @@ class PolicyNode(LifecycleNode):
         _in_range("max_action_rate", p["max_action_rate"], 0.0, np.inf)
         if not p["model_path"]:
             raise ValueError("parameter model_path is required (an exported .onnx policy)")
+        if p["action_type"] == "joint_trajectory" and not (p["action_joint_names"] or p["joint_names"]):
+            raise ValueError("action_type joint_trajectory needs action_joint_names (or joint_names)")
         if p["on_timeout"] == "hold_measured" and p["observation_type"] != "joint_state":
             raise ValueError("on_timeout hold_measured needs observation_type joint_state (the measured positions)")
         return p
@@ -213,12 +226,16 @@ class PolicyNode(LifecycleNode):
         p = self.p
         try:
             self.runtime = self._load_model(p["model_path"], p["model_sha256"])
+            self.action_joints = list(p["action_joint_names"] or p["joint_names"])
             self._read = self._make_reader()
             self.limits = CommandLimits(self.runtime.action_low, self.runtime.action_high, p["action_min"],
                                         p["action_max"], p["max_action_rate"])
-            if p["on_timeout"] == "hold_measured" and len(p["joint_names"]) != self.runtime.act_dim:
-                raise ValueError(f"on_timeout hold_measured: {len(p['joint_names'])} joints, the model has "
+            if p["action_type"] == "joint_trajectory" and len(self.action_joints) != self.runtime.act_dim:
+                raise ValueError(f"action_type joint_trajectory: {len(self.action_joints)} joints, the model has "
                                  f"{self.runtime.act_dim} actions")
+            if p["on_timeout"] == "hold_measured" and len(self.action_joints) != self.runtime.act_dim:
+                raise ValueError(f"on_timeout hold_measured: {len(self.action_joints)} commanded joints "
+                                 f"(action_joint_names, or joint_names), the model has {self.runtime.act_dim} actions")
         except (ModelError, ValueError) as exc:
             self.runtime = None
             self.get_logger().fatal(f"cannot configure: {exc}")
@@ -275,7 +292,7 @@ class PolicyNode(LifecycleNode):
     def _make_reader(self):
         if self.p["observation_type"] == "float64_multi_array":
             return from_multi_array
-        reader = JointStateReader(list(self.p["joint_names"]), list(self.p["joint_state_fields"]))
+        reader = JointStateReader(list(self.p["joint_names"]), list(self.p["joint_state_fields"]), self.action_joints)
         if reader.size != self.runtime.obs_dim:
             raise ValueError(f"{len(reader.joint_names)} joints x {len(reader.fields)} fields = {reader.size} "
                              f"values, the model observes {self.runtime.obs_dim}")
@@ -284,16 +301,20 @@ class PolicyNode(LifecycleNode):
     def _create_entities(self) -> None:
         p = self.p
         depth = p["qos_depth"]
+        action_type = JointTrajectory if p["action_type"] == "joint_trajectory" else Float64MultiArray
         self.action_pub = self.create_publisher(
-            Float64MultiArray, p["action_topic"], keep_last_qos(p["action_qos"], depth, "action_qos"),
+            action_type, p["action_topic"], keep_last_qos(p["action_qos"], depth, "action_qos"),
             event_callbacks=PublisherEventCallbacks(incompatible_qos=self._on_incompatible_qos("action")))
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.info_pub = self.create_publisher(DiagnosticArray, "~/policy_info", depth) if p["publish_info"] else None
         msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
         subscription = self.create_subscription(
             msg_type, p["observation_topic"], self._on_observation,
             keep_last_qos(p["observation_qos"], depth, "observation_qos"),
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos("observation")))
         self._entities = [self.action_pub, self.diagnostics_pub, subscription]
+        if self.info_pub is not None:
+            self._entities.append(self.info_pub)
         if p["mode"] == "timer":
             self._entities.append(self.create_timer(1.0 / p["rate_hz"], self._on_timer))
         tick = min(p["observation_timeout_s"] / 5.0, WATCHDOG_TICK_S)
@@ -312,6 +333,7 @@ class PolicyNode(LifecycleNode):
     def _reset_stream(self) -> None:
         """A new episode: no previous observation (the OOD pair), no last action, no pending observation."""
         self._latest = self._last_obs_time = None
+        self._latest_stamp, self._latest_sequence = None, 0  # the observation's header stamp, its number
         self._new_observation = False
         self._last_action = self._last_action_time = None
         self._last_ood: float | None = None
@@ -344,6 +366,8 @@ class PolicyNode(LifecycleNode):
                 self._period_s = interval if self._period_s is None else \
                     (1 - RATE_SMOOTHING) * self._period_s + RATE_SMOOTHING * interval
             self._latest, self._last_obs_time, self._new_observation = observation, now, True
+            self._latest_stamp = msg.header.stamp if hasattr(msg, "header") else None
+            self._latest_sequence = self.counters["received"]
             if self._stale:
                 self._stale = False
                 if self.p["auto_resume"]:
@@ -485,6 +509,7 @@ class PolicyNode(LifecycleNode):
     # ------------------------------------------------------------------ acting
     def _act(self, observation: np.ndarray) -> None:
         runtime = self.runtime  # a reload may swap it meanwhile: this inference finishes on this one
+        stamp, sequence = self._latest_stamp, self._latest_sequence
         start = time.perf_counter()
         try:
             out = runtime.act(observation)
@@ -498,7 +523,8 @@ class PolicyNode(LifecycleNode):
                                     f"safe action ({self.p['on_timeout']}): {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
                                     throttle_duration_sec=WARN_EVERY_S)
             return
-        self._latency_us.append((time.perf_counter() - start) * 1e6)
+        inference_us = (time.perf_counter() - start) * 1e6
+        self._latency_us.append(inference_us)
         self._last_ood = float(out.ood_score)
         if not np.isfinite(out.action).all():
             self.counters["nonfinite_actions"] += 1
@@ -513,6 +539,8 @@ class PolicyNode(LifecycleNode):
             self._holding = False
             self._publish(self.limits.shape(out.action, self._last_action, dt_s), safe=False)
         self.counters["processed"] += 1
+        if self.info_pub is not None:
+            self._publish_info(out, stamp, sequence, inference_us, runtime)
 
     def _command_period_s(self) -> float:
         """How often the safe action repeats: the timer's period, or the observed input period (event mode)."""
@@ -531,7 +559,24 @@ class PolicyNode(LifecycleNode):
         self._last_action, self._last_action_time = action, self._steady.now()
         if safe:
             self.counters["safe_actions"] += 1
-        self.action_pub.publish(Float64MultiArray(data=action.tolist()))
+        if self.p["action_type"] == "joint_trajectory":
+            # one point, reached one command period from now (a zero header stamp: start at once); the
+            # controller's cmd_timeout then stops the joints if no newer command follows
+            period = Duration(nanoseconds=int(self._command_period_s() * 1e9)).to_msg()
+            point = JointTrajectoryPoint(positions=action.tolist(), time_from_start=period)
+            self.action_pub.publish(JointTrajectory(joint_names=self.action_joints, points=[point]))
+        else:
+            self.action_pub.publish(Float64MultiArray(data=action.tolist()))
+
+    def _publish_info(self, out, stamp, sequence: int, inference_us: float, runtime: PolicyRuntime) -> None:
+        """~/policy_info: which observation this action answers (its stamp and number) and what came with it."""
+        values = {"observation_sequence": str(sequence), "q_value": f"{float(out.q_value):.9g}",
+                  "ood_score": f"{float(out.ood_score):.9g}", "inference_us": f"{inference_us:.1f}",
+                  "model_sha256": runtime.sha256}
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{self.get_fully_qualified_name()}: action",
+                                  message="action", values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        header = Header(stamp=stamp if stamp is not None else self.get_clock().now().to_msg())
+        self.info_pub.publish(DiagnosticArray(header=header, status=[status]))
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -545,7 +590,8 @@ def main(args=None) -> int:
     # that never completes). Here a signal only asks the loop below to end; the node is then
     # destroyed and the context shut down on this thread, between callbacks.
     stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in STOP_SIGNALS}
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, lambda *_: stop.set())
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # rcl's parser refuses the --ros-args (a list of mixed types, ...)
@@ -587,9 +633,7 @@ def main(args=None) -> int:
         rclpy.try_shutdown()
         faulthandler.cancel_dump_traceback_later()
         guard.cancel()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return 0
+    return 0  # the stop handlers stay: a second signal during teardown must not kill the process
 
 
 if __name__ == "__main__":
