@@ -151,3 +151,12 @@ def test_joint_trajectory_actions_and_the_hold_measured_safe_action(ros, node_en
     finally:
         probe.close()
         assert node.stop(signal.SIGINT) == 0, node.log()
+
+
+def test_the_watchdog_runs_on_steady_time_when_sim_time_stands_still(start, node_models):
+    # use_sim_time without a /clock publisher: ROS time stays at 0, and a watchdog on it would never fire
+    node, probe = start(model_path=node_models["k1"], use_sim_time=True, observation_timeout_s=0.3)
+    probe.request(OBS)
+    assert spin_until(probe.node, lambda: len(probe.actions) >= 3, 5.0), node.log()
+    for action in probe.actions[1:]:
+        np.testing.assert_array_equal(action, ZERO)
