@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
+import tempfile
 import sys
 import time
 from pathlib import Path
@@ -88,6 +90,42 @@ class _Driver:
         return np.asarray(self.arrivals[1:count + 1])
 
 
+    def reload_gap(self, observation: np.ndarray, model: str | Path, rate_hz: float = 100.0,
+                   around_s: float = 1.0) -> dict:
+        """Observations at `rate_hz` while the node reloads `model` (a parameter set): the longest gap
+        between two actions from `around_s` before the request until `around_s` after its answer."""
+        from rclpy.parameter import Parameter
+        from rclpy.parameter_client import AsyncParameterClient
+
+        msg = Float64MultiArray(data=[float(v) for v in observation])
+        timer = self.node.create_timer(1.0 / rate_hz, lambda: self.pub.publish(msg))
+        client = AsyncParameterClient(self.node, "policy_node")
+        try:
+            if not client.wait_for_services(10.0):
+                raise RuntimeError("no parameter services on policy_node")
+            self.arrivals.clear()
+            _spin_for(self.node, around_s)
+            requested = time.perf_counter()
+            future = client.set_parameters([Parameter("model_path", value=str(model))])
+            rclpy.spin_until_future_complete(self.node, future, timeout_sec=30.0)
+            answered = time.perf_counter()
+            if not (future.done() and future.result().results[0].successful):
+                raise RuntimeError(f"the node refused the reload of {model}")
+            _spin_for(self.node, around_s)
+        finally:
+            self.node.destroy_timer(timer)
+        gaps = np.diff(np.asarray(self.arrivals)) * 1e3
+        return {"reload_rate_hz": rate_hz, "reload_s": answered - requested,
+                "reload_max_gap_ms": float(gaps.max()) if gaps.size else float("nan"),
+                "reload_max_gap_periods": float(gaps.max() * rate_hz / 1e3) if gaps.size else float("nan")}
+
+
+def _spin_for(node, seconds: float) -> None:
+    deadline = time.perf_counter() + seconds
+    while time.perf_counter() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.01)
+
+
 def _start(command: list[str], env: dict) -> subprocess.Popen:
     return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
@@ -117,6 +155,10 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
                     while "inference_p50_us" not in driver.diagnostics and time.monotonic() < deadline:
                         rclpy.spin_once(driver.node, timeout_sec=0.1)
                     result["node_inference_p50_us"] = float(driver.diagnostics.get("inference_p50_us", "nan"))
+                    with tempfile.TemporaryDirectory() as folder:  # a reload of the same model, from a copy
+                        copy = Path(folder) / "reload.onnx"
+                        shutil.copyfile(model, copy)
+                        result.update(driver.reload_gap(observation, copy))
             finally:
                 stop_process(proc)
             driver.arrivals.clear()
@@ -144,6 +186,9 @@ def print_bench_ros(r: dict) -> None:
     print(f"  policy node  p50 {r['rtt_p50_us']:8.0f} us   p99 {r['rtt_p99_us']:8.0f} us   "
           f"({r['rtt_over_echo_p50']:.2f}x / {r['rtt_over_echo_p99']:.2f}x the echo)")
     print(f"  of which inference in the node: p50 {r['node_inference_p50_us']:.0f} us (its diagnostics)")
+    print(f"reload of the model while observations arrive at {r['reload_rate_hz']:.0f} Hz: answered in "
+          f"{r['reload_s'] * 1e3:.0f} ms, longest gap between actions {r['reload_max_gap_ms']:.1f} ms "
+          f"({r['reload_max_gap_periods']:.2f} periods)")
     print(f"timer mode at {r['timer_hz']:.0f} Hz, {r['timer_cycles']} cycles seen by a subscriber: "
           f"period p50 {r['timer_period_p50_us']:.0f} us, |jitter| p99 {r['timer_jitter_p99_us']:.0f} us")
     print(json.dumps(r))

@@ -182,8 +182,14 @@ class PolicyNode(LifecycleNode):
         self._lock = threading.Lock()
         self._active = self._armed = self._stale = self._holding = False
         self._entities: list = []
+        # Three callback groups, one executor thread each: observations and acting; the watchdog; and the
+        # node's default group (services, parameters, lifecycle, diagnostics), where a model reload
+        # loads and warms up without holding up the other two.
+        self._serving_group = MutuallyExclusiveCallbackGroup()
         self._watchdog_group = MutuallyExclusiveCallbackGroup()
+        self._pending: PolicyRuntime | None = None  # a reload checked and accepted, swapped in after the set
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
         self.create_timer(self.p["diagnostics_period_s"], self._on_diagnostics)
 
     # ------------------------------------------------------------------ parameters
@@ -310,13 +316,13 @@ class PolicyNode(LifecycleNode):
         msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
         subscription = self.create_subscription(
             msg_type, p["observation_topic"], self._on_observation,
-            keep_last_qos(p["observation_qos"], depth, "observation_qos"),
+            keep_last_qos(p["observation_qos"], depth, "observation_qos"), callback_group=self._serving_group,
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos("observation")))
         self._entities = [self.action_pub, self.diagnostics_pub, subscription]
         if self.info_pub is not None:
             self._entities.append(self.info_pub)
         if p["mode"] == "timer":
-            self._entities.append(self.create_timer(1.0 / p["rate_hz"], self._on_timer))
+            self._entities.append(self.create_timer(1.0 / p["rate_hz"], self._on_timer, callback_group=self._serving_group))
         tick = min(p["observation_timeout_s"] / 5.0, WATCHDOG_TICK_S)
         self._entities += [
             self.create_timer(tick, self._on_watchdog, callback_group=self._watchdog_group, clock=self._steady),
@@ -444,7 +450,9 @@ class PolicyNode(LifecycleNode):
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """A new model_path (and model_sha256, set together to change a pinned model) is loaded, checked
-        against itself and against the serving model, and swapped in only if all of that holds."""
+        against itself and against the serving model; accepted only if all of that holds. This runs in the
+        default callback group: the old model keeps serving meanwhile, and the swap waits for
+        `_on_parameters_set`, after the whole set was accepted."""
         changed = {p.name: p.value for p in params if p.name in RUNTIME_PARAMETERS}
         if not changed:
             return SetParametersResult(successful=True)
@@ -464,11 +472,18 @@ class PolicyNode(LifecycleNode):
             self.counters["reloads_refused"] += 1
             self.get_logger().error(f"model {path} refused, still serving {self.runtime.path}: {reason}")
             return SetParametersResult(successful=False, reason=reason)
-        self.runtime = candidate  # one reference swap: the next callback uses the new model
-        self.p.update(model_path=path, model_sha256=sha256)
+        self._pending = candidate
+        return SetParametersResult(successful=True)
+
+    def _on_parameters_set(self, params) -> None:
+        candidate, self._pending = self._pending, None
+        if candidate is None:
+            return
+        with self._lock:
+            self.runtime = candidate  # one reference swap: the next inference uses the new model
+        self.p.update(model_path=str(candidate.path), model_sha256=self.get_parameter("model_sha256").value)
         self.counters["reloads"] += 1
         self.get_logger().info(f"now serving {candidate.path} ({candidate.provenance})")
-        return SetParametersResult(successful=True)
 
     def _on_diagnostics(self) -> None:
         if self.runtime is None or not self._entities:
@@ -612,8 +627,8 @@ def main(args=None) -> int:
                 node = None
                 return 1
             node.trigger_activate()
-        # Two threads: the watchdog's callback group runs beside inference, never behind it.
-        executor = MultiThreadedExecutor(num_threads=2)
+        # The watchdog's and the reload's callback groups run beside inference, never behind it.
+        executor = MultiThreadedExecutor(num_threads=3)  # one per callback group
         executor.add_node(node)
         while not stop.is_set():
             executor.spin_once(timeout_sec=SPIN_PERIOD_S)
