@@ -13,7 +13,7 @@ Observations (std_msgs/Float64MultiArray or sensor_msgs/JointState) in, actions
 Nothing malformed, non-finite or stale reaches the action topic: bad observations are dropped and
 counted, a non-finite action is never published, every action passes the command limits
 (`safety.CommandLimits`). When valid observations stop for longer than `observation_timeout_s`, the
-watchdog (steady time, its own callback group and thread: neither a stopped /clock nor a stuck
+watchdog (steady time, a thread of its own: neither a stopped /clock nor a stuck
 inference silences it) disarms the node and repeats the safe action at the command rate until
 `~/enable` arms it again (or, with `auto_resume`, until observations return). `~/reset` starts a new
 episode. Only numpy and onnxruntime do the work here (through `export.runtime`): never torch.
@@ -32,11 +32,9 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
@@ -177,16 +175,15 @@ class PolicyNode(LifecycleNode):
         self.runtime: PolicyRuntime | None = None
         self.counters: Counter[str] = Counter()
         self._latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
-        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         # One lock for what the watchdog's thread shares with the others; never held during inference.
         self._lock = threading.Lock()
         self._active = self._armed = self._stale = self._holding = False
         self._entities: list = []
-        # Three callback groups, one executor thread each: observations and acting; the watchdog; and the
-        # node's default group (services, parameters, lifecycle, diagnostics), where a model reload
-        # loads and warms up without holding up the other two.
-        self._serving_group = MutuallyExclusiveCallbackGroup()
-        self._watchdog_group = MutuallyExclusiveCallbackGroup()
+        # The watchdog is a thread of its own on steady time (time.monotonic), not an executor callback:
+        # neither a stopped /clock nor a stuck inference can silence it. (rclpy's MultiThreadedExecutor
+        # would give it a thread too, but it multiplied the node's round trip: README, "Benchmarks".)
+        self._watchdog_stop = threading.Event()
+        self._watchdog: threading.Thread | None = None
         self._pending: PolicyRuntime | None = None  # a reload checked and accepted, swapped in after the set
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
@@ -316,20 +313,25 @@ class PolicyNode(LifecycleNode):
         msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
         subscription = self.create_subscription(
             msg_type, p["observation_topic"], self._on_observation,
-            keep_last_qos(p["observation_qos"], depth, "observation_qos"), callback_group=self._serving_group,
+            keep_last_qos(p["observation_qos"], depth, "observation_qos"),
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos("observation")))
         self._entities = [self.action_pub, self.diagnostics_pub, subscription]
         if self.info_pub is not None:
             self._entities.append(self.info_pub)
         if p["mode"] == "timer":
-            self._entities.append(self.create_timer(1.0 / p["rate_hz"], self._on_timer, callback_group=self._serving_group))
+            self._entities.append(self.create_timer(1.0 / p["rate_hz"], self._on_timer))
+        self._entities += [self.create_service(SetBool, "~/enable", self._on_enable),
+                           self.create_service(Trigger, "~/reset", self._on_reset)]
         tick = min(p["observation_timeout_s"] / 5.0, WATCHDOG_TICK_S)
-        self._entities += [
-            self.create_timer(tick, self._on_watchdog, callback_group=self._watchdog_group, clock=self._steady),
-            self.create_service(SetBool, "~/enable", self._on_enable),
-            self.create_service(Trigger, "~/reset", self._on_reset)]
+        self._watchdog_stop.clear()
+        self._watchdog = threading.Thread(target=self._watchdog_loop, args=(tick,), name="watchdog", daemon=True)
+        self._watchdog.start()
 
     def _destroy_entities(self) -> None:
+        if self._watchdog is not None:
+            self._watchdog_stop.set()
+            self._watchdog.join()
+            self._watchdog = None
         for entity in self._entities:
             destroy = {"Publisher": self.destroy_publisher, "Subscription": self.destroy_subscription,
                        "Timer": self.destroy_timer, "Service": self.destroy_service}[type(entity).__name__]
@@ -365,10 +367,10 @@ class PolicyNode(LifecycleNode):
         self._outside_bounds = not self.runtime.in_bounds(np.atleast_2d(observation))[0]
         if self._outside_bounds:  # out_of_bounds clip or allow: served, counted, flagged
             self.counters["served_out_of_bounds"] += 1
-        now = self._steady.now()
+        now = time.monotonic()
         with self._lock:
             if self._last_obs_time is not None:
-                interval = (now - self._last_obs_time).nanoseconds * 1e-9
+                interval = now - self._last_obs_time
                 self._period_s = interval if self._period_s is None else \
                     (1 - RATE_SMOOTHING) * self._period_s + RATE_SMOOTHING * interval
             self._latest, self._last_obs_time, self._new_observation = observation, now, True
@@ -397,13 +399,21 @@ class PolicyNode(LifecycleNode):
                 if self._active and self._armed and not self._stale:
                     self._publish(self._last_action, safe=False)
 
+    def _watchdog_loop(self, tick_s: float) -> None:
+        while not self._watchdog_stop.wait(tick_s):
+            try:
+                self._on_watchdog()
+            except Exception as exc:  # e.g. a publisher destroyed under it at shutdown: never a traceback
+                if not self._watchdog_stop.is_set():
+                    self.get_logger().error(f"watchdog: {exc}", throttle_duration_sec=WARN_EVERY_S)
+
     def _on_watchdog(self) -> None:
-        """On steady time, in its own callback group: the timeout, then the safe action at the command rate."""
-        now = self._steady.now()
+        """On steady time, in its own thread: the timeout, then the safe action at the command rate."""
+        now = time.monotonic()
         with self._lock:
             if not self._active or self._last_obs_time is None and not self._holding:
                 return
-            age_s = (now - self._last_obs_time).nanoseconds * 1e-9 if self._last_obs_time is not None else 0.0
+            age_s = now - self._last_obs_time if self._last_obs_time is not None else 0.0
             if not self._stale and self._last_obs_time is not None and age_s > self.p["observation_timeout_s"]:
                 self._stale, self._holding = True, True
                 if not self.p["auto_resume"]:
@@ -415,7 +425,7 @@ class PolicyNode(LifecycleNode):
                     f"no valid observation for {age_s:.2f} s: repeating the safe action ({self.p['on_timeout']}) "
                     + ("until observations return" if self.p["auto_resume"] else "until ~/enable arms the node"))
             elif self._holding and self._last_action_time is not None and \
-                    (now - self._last_action_time).nanoseconds * 1e-9 >= self._command_period_s():
+                    now - self._last_action_time >= self._command_period_s():
                 self._publish(self._safe_action())
 
     def _on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
@@ -450,9 +460,9 @@ class PolicyNode(LifecycleNode):
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """A new model_path (and model_sha256, set together to change a pinned model) is loaded, checked
-        against itself and against the serving model; accepted only if all of that holds. This runs in the
-        default callback group: the old model keeps serving meanwhile, and the swap waits for
-        `_on_parameters_set`, after the whole set was accepted."""
+        against itself and against the serving model; accepted only if all of that holds. The swap waits
+        for `_on_parameters_set`, after the whole set was accepted. The load runs on the executor: the
+        watchdog's thread keeps running, observations wait (README, "Benchmarks": the gap it leaves)."""
         changed = {p.name: p.value for p in params if p.name in RUNTIME_PARAMETERS}
         if not changed:
             return SetParametersResult(successful=True)
@@ -549,8 +559,8 @@ class PolicyNode(LifecycleNode):
         with self._lock:
             if not (self._active and self._armed and not self._stale):
                 return  # disarmed while it inferred (a timeout, ~/enable false, a stop): not sent
-            now = self._steady.now()
-            dt_s = None if self._last_action_time is None else (now - self._last_action_time).nanoseconds * 1e-9
+            now = time.monotonic()
+            dt_s = None if self._last_action_time is None else now - self._last_action_time
             self._holding = False
             self._publish(self.limits.shape(out.action, self._last_action, dt_s), safe=False)
         self.counters["processed"] += 1
@@ -571,7 +581,7 @@ class PolicyNode(LifecycleNode):
     def _publish(self, action: np.ndarray, safe: bool = True) -> None:
         """Called with the lock held."""
         action = np.asarray(action, dtype=np.float64)
-        self._last_action, self._last_action_time = action, self._steady.now()
+        self._last_action, self._last_action_time = action, time.monotonic()
         if safe:
             self.counters["safe_actions"] += 1
         if self.p["action_type"] == "joint_trajectory":
@@ -627,8 +637,7 @@ def main(args=None) -> int:
                 node = None
                 return 1
             node.trigger_activate()
-        # The watchdog's and the reload's callback groups run beside inference, never behind it.
-        executor = MultiThreadedExecutor(num_threads=3)  # one per callback group
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set():
             executor.spin_once(timeout_sec=SPIN_PERIOD_S)
