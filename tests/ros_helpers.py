@@ -3,6 +3,7 @@ loopback-only discovery."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -78,8 +79,9 @@ class NodeProcess:
 def params(**values) -> list[str]:
     out = []
     for name, value in values.items():
-        if isinstance(value, (list, tuple)):
-            value = "[" + ",".join(str(v) for v in value) + "]"
+        if isinstance(value, (list, tuple)):  # strings quoted: an entry may hold brackets, commas, spaces
+            value = "[" + ",".join(json.dumps(v) if isinstance(v, str) and not v.isidentifier() else str(v)
+                                   for v in value) + "]"
         out += ["-p", f"{name}:={value}"]
     return out
 

@@ -13,7 +13,7 @@ from tests.helpers import ROOT
 LAYERS = [
     # torch-free: what a robot runs
     "export.contract", "dmgdp_core.config", "dmgdp_core.scores", "export.runtime", "dmgdp_core.rollout",
-    "dmgdp_ros.observations", "dmgdp_ros.safety", "dmgdp_core.processes", "dmgdp_core.dds",
+    "dmgdp_ros.observations", "dmgdp_ros.safety", "dmgdp_ros.sources", "dmgdp_core.processes", "dmgdp_core.dds",
     # the nodes: the runtime and what nodes need
     "dmgdp_ros.policy_node", "sim_bridge.bridge_node",
     # the trainer (torch)

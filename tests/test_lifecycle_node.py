@@ -160,3 +160,43 @@ def test_the_watchdog_runs_on_steady_time_when_sim_time_stands_still(start, node
     assert spin_until(probe.node, lambda: len(probe.actions) >= 3, 5.0), node.log()
     for action in probe.actions[1:]:
         np.testing.assert_array_equal(action, ZERO)
+
+
+def test_an_observation_assembled_from_joint_states_and_odometry(ros, node_env, node_models, tmp_path):
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    from export.runtime import PolicyRuntime
+
+    sources = ["/joints sensor_msgs/JointState position[b,a] velocity[a,b]",
+               "/odom nav_msgs/Odometry pose.pose.position.z twist.twist.linear.x twist.twist.angular.z"]
+    node = NodeProcess("policy_node", params(model_path=node_models["k1"], observation_sources=sources,
+                                             max_source_age_s=0.5, sync_slop_s=0.05, seed=6, qos_depth=10,
+                                             observation_timeout_s=60.0), tmp_path / "node.log", env=node_env)
+    probe = Probe()
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    joints_pub = probe.node.create_publisher(JointState, "/joints", qos)
+    odom_pub = probe.node.create_publisher(Odometry, "/odom", qos)
+    reference = PolicyRuntime(node_models["k1"], seed=6)
+    try:
+        assert spin_until(probe.node, lambda: joints_pub.get_subscription_count() > 0 and odom_pub.get_subscription_count() > 0
+                          and probe.action_sub.get_publisher_count() > 0, 30.0), node.log()
+        odom = Odometry()
+        odom.pose.pose.position.z, odom.twist.twist.linear.x, odom.twist.twist.angular.z = 0.6, 1.5, -0.2
+        for _ in range(3):  # a stream, as odometry is: the first message may go before discovery settles
+            odom_pub.publish(odom)
+            probe.idle(0.05)
+        joints = JointState(name=["a", "b"], position=[0.1, 0.2], velocity=[-0.3, 0.4])
+        joints_pub.publish(joints)
+        assert spin_until(probe.node, lambda: len(probe.actions) == 1, 10.0), node.log()
+        # the model's order: position[b, a], velocity[a, b], then the odometry's three fields
+        expected = reference.act(np.array([0.2, 0.1, -0.3, 0.4, 0.6, 1.5, -0.2])).action
+        np.testing.assert_allclose(probe.actions[0], expected, atol=1e-7)
+        probe.idle(0.7)  # the odometry is now older than max_source_age_s: no observation
+        joints_pub.publish(joints)
+        status = probe.status_where(lambda v: v["dropped_stale_source"] == "1")
+        assert status["processed"] == "1" and len(probe.actions) == 1
+    finally:
+        probe.close()
+        assert node.stop(signal.SIGINT) == 0, node.log()

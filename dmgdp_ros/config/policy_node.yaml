@@ -11,6 +11,13 @@
     observation_type: float64_multi_array   # or joint_state
     joint_names: []                 # joint_state only: the order the model expects
     joint_state_fields: [position, velocity]
+    # several topics assembled into one observation (replaces observation_topic / observation_type),
+    # 'TOPIC TYPE FIELD [FIELD ...]' each; the first triggers. E.g.
+    #   ["/joint_states sensor_msgs/JointState position[hip,knee] velocity[hip,knee]",
+    #    "/odom nav_msgs/Odometry pose.pose.position.z twist.twist.linear.x"]
+    observation_sources: []
+    max_source_age_s: 0.1           # a non-trigger source's message older than this: no observation
+    sync_slop_s: 0.02               # header stamps further than this from the trigger's: no observation
     action_type: float64_multi_array   # or joint_trajectory (joint_trajectory_controller)
     action_joint_names: []          # joint_trajectory: the commanded joints (empty: joint_names)
     publish_info: false             # ~/policy_info per action: observation stamp, Q, OOD score, timing

@@ -37,7 +37,8 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import JointState
+from nav_msgs.msg import Odometry
+from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -48,8 +49,11 @@ from export.runtime import (OUT_OF_BOUNDS, ModelError, NonFiniteObservation, Obs
 
 from .observations import OBSERVATION_TYPES, JointStateReader, MalformedObservation, from_multi_array
 from .safety import SAFE_ACTIONS, CommandLimits, safe_action
+from .sources import ObservationAssembler, StaleSource, parse_source
 
 MODES = ("event", "timer")
+SOURCE_MESSAGES = {"sensor_msgs/JointState": JointState, "nav_msgs/Odometry": Odometry, "sensor_msgs/Imu": Imu,
+                   "std_msgs/Float64MultiArray": Float64MultiArray}
 ACTION_TYPES = ("float64_multi_array", "joint_trajectory")
 ACTION_QOS = ("reliable", "best_effort")
 MAX_RATE_HZ = 10_000.0
@@ -72,6 +76,13 @@ PARAMETERS = {
                      "topic of the actions (std_msgs/Float64MultiArray), e.g. /<controller>/commands"),
     "observation_type": ("float64_multi_array", ParameterType.PARAMETER_STRING,
                          "float64_multi_array, or joint_state (reordered by joint_names)"),
+    "observation_sources": ([], ParameterType.PARAMETER_STRING_ARRAY,
+                            "several topics assembled into one observation, 'TOPIC TYPE FIELD [FIELD ...]' each "
+                            "(dmgdp_ros/sources.py); the first triggers. Replaces observation_topic and _type"),
+    "max_source_age_s": (0.1, ParameterType.PARAMETER_DOUBLE,
+                         "observation_sources: the oldest a non-trigger source's message may be, > 0"),
+    "sync_slop_s": (0.02, ParameterType.PARAMETER_DOUBLE,
+                    "observation_sources: the largest header-stamp difference to the trigger's, > 0"),
     "joint_names": ([], ParameterType.PARAMETER_STRING_ARRAY,
                     "joint_state only: the joints in the order the model expects"),
     "joint_state_fields": (["position", "velocity"], ParameterType.PARAMETER_STRING_ARRAY,
@@ -179,6 +190,7 @@ class PolicyNode(LifecycleNode):
         self._lock = threading.Lock()
         self._active = self._armed = self._stale = self._holding = False
         self._entities: list = []
+        self._assembler: ObservationAssembler | None = None
         # The watchdog is a thread of its own on steady time (time.monotonic), not an executor callback:
         # neither a stopped /clock nor a stuck inference can silence it. (rclpy's MultiThreadedExecutor
         # would give it a thread too, but it multiplied the node's round trip: README, "Benchmarks".)
@@ -208,6 +220,7 @@ class PolicyNode(LifecycleNode):
                               ("action_qos", ACTION_QOS)):
             _choice(name, p[name], choices)
         for name, high in (("observation_timeout_s", MAX_PERIOD_S), ("rate_hz", MAX_RATE_HZ),
+                           ("max_source_age_s", MAX_PERIOD_S), ("sync_slop_s", MAX_PERIOD_S),
                            ("diagnostics_period_s", MAX_PERIOD_S)):
             _in_range(name, p[name], 0.0, high, open_low=True)
         _in_range("qos_depth", p["qos_depth"], 1, MAX_QOS_DEPTH)
@@ -231,6 +244,7 @@ class PolicyNode(LifecycleNode):
             self.runtime = self._load_model(p["model_path"], p["model_sha256"])
             self.action_joints = list(p["action_joint_names"] or p["joint_names"])
             self._read = self._make_reader()
+            self._assembler = self._make_assembler()
             self.limits = CommandLimits(self.runtime.action_low, self.runtime.action_high, p["action_min"],
                                         p["action_max"], p["max_action_rate"])
             if p["action_type"] == "joint_trajectory" and len(self.action_joints) != self.runtime.act_dim:
@@ -292,6 +306,14 @@ class PolicyNode(LifecycleNode):
                              f"the candidates parameter asks for {self.p['candidates']}")
         return runtime
 
+    def _make_assembler(self) -> ObservationAssembler | None:
+        if not self.p["observation_sources"]:
+            return None
+        # the assembled length is checked against the model's obs_dim on every observation (a sequence
+        # without a selector has no length until a message arrives)
+        return ObservationAssembler([parse_source(spec) for spec in self.p["observation_sources"]],
+                                    self.p["max_source_age_s"], self.p["sync_slop_s"])
+
     def _make_reader(self):
         if self.p["observation_type"] == "float64_multi_array":
             return from_multi_array
@@ -310,12 +332,18 @@ class PolicyNode(LifecycleNode):
             event_callbacks=PublisherEventCallbacks(incompatible_qos=self._on_incompatible_qos("action")))
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.info_pub = self.create_publisher(DiagnosticArray, "~/policy_info", depth) if p["publish_info"] else None
-        msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
-        subscription = self.create_subscription(
-            msg_type, p["observation_topic"], self._on_observation,
-            keep_last_qos(p["observation_qos"], depth, "observation_qos"),
-            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos("observation")))
-        self._entities = [self.action_pub, self.diagnostics_pub, subscription]
+        observation_qos = keep_last_qos(p["observation_qos"], depth, "observation_qos")
+        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos("observation"))
+        if self._assembler is not None:
+            subscriptions = [self.create_subscription(SOURCE_MESSAGES[source.type_name], source.topic,
+                                                      lambda msg, i=i: self._on_source(i, msg), observation_qos,
+                                                      event_callbacks=events)
+                             for i, source in enumerate(self._assembler.sources)]
+        else:
+            msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
+            subscriptions = [self.create_subscription(msg_type, p["observation_topic"], self._on_observation,
+                                                      observation_qos, event_callbacks=events)]
+        self._entities = [self.action_pub, self.diagnostics_pub, *subscriptions]
         if self.info_pub is not None:
             self._entities.append(self.info_pub)
         if p["mode"] == "timer":
@@ -349,20 +377,43 @@ class PolicyNode(LifecycleNode):
         self._period_s = None  # event mode: the observed input period
         if self.runtime is not None:
             self.runtime.reset()
+        if self._assembler is not None:
+            self._assembler.reset()
 
     # ------------------------------------------------------------------ callbacks
     def _on_observation(self, msg) -> None:
         self.counters["received"] += 1
+        if self.runtime is not None:
+            self._serve(lambda: self._read(msg), msg)
+
+    def _on_source(self, index: int, msg) -> None:
+        """One of several observation_sources: the first one triggers an observation."""
+        if index == 0:
+            self.counters["received"] += 1
         if self.runtime is None:
             return
         try:
-            observation = self.runtime.validate_observation(self._read(msg))
+            self._assembler.update(index, msg, time.monotonic())
+        except MalformedObservation as exc:
+            self._drop(exc)
+            return
+        if index == 0:
+            self._serve(lambda: self._assembler.assemble(time.monotonic()), msg)
+
+    def _drop(self, exc: Exception) -> None:
+        reason = ("dropped_out_of_bounds" if isinstance(exc, OutOfBoundsObservation)
+                  else "dropped_nonfinite" if isinstance(exc, NonFiniteObservation)
+                  else "dropped_stale_source" if isinstance(exc, StaleSource) else "dropped_malformed")
+        self.counters[reason] += 1
+        self.get_logger().warning(f"observation dropped ({self.counters[reason]} {reason} so far): {exc}",
+                                  throttle_duration_sec=WARN_EVERY_S)
+
+    def _serve(self, read, msg) -> None:
+        """read() -> the observation's values; checked, recorded, and acted on in event mode."""
+        try:
+            observation = self.runtime.validate_observation(read())
         except (MalformedObservation, ObservationError) as exc:
-            reason = ("dropped_out_of_bounds" if isinstance(exc, OutOfBoundsObservation)
-                      else "dropped_nonfinite" if isinstance(exc, NonFiniteObservation) else "dropped_malformed")
-            self.counters[reason] += 1
-            self.get_logger().warning(f"observation dropped ({self.counters[reason]} {reason} so far): {exc}",
-                                      throttle_duration_sec=WARN_EVERY_S)
+            self._drop(exc)
             return
         self._outside_bounds = not self.runtime.in_bounds(np.atleast_2d(observation))[0]
         if self._outside_bounds:  # out_of_bounds clip or allow: served, counted, flagged
@@ -516,7 +567,7 @@ class PolicyNode(LifecycleNode):
         values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
                   **{k: str(self.counters[k]) for k in ("received", "processed", "dropped_malformed",
                                                         "dropped_nonfinite", "dropped_out_of_bounds",
-                                                        "served_out_of_bounds", "safe_actions",
+                                                        "served_out_of_bounds", "dropped_stale_source", "safe_actions",
                                                         "nonfinite_actions", "inference_errors", "timeouts",
                                                         "reloads", "reloads_refused", "resets",
                                                         "incompatible_qos_observation", "incompatible_qos_action")},
