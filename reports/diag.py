@@ -1,3 +1,7 @@
+"""The diagnostics summary of a tuning sweep (issue 13), one row per trial over its last 2000 steps:
+
+    python3 reports/diag.py SWEEP_DIR        (a runs/sweeps/NAME folder, or a report's sweep/ folder)
+"""
 import csv, glob, json, sys
 import numpy as np
 rows=[]
