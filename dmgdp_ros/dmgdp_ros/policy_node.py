@@ -277,13 +277,13 @@ class PolicyNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
-        self._destroy_entities()
+        self.destroy_entities()
         self.runtime = None
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:
         self.stop_serving("shutting down")
-        self._destroy_entities()
+        self.destroy_entities()
         return TransitionCallbackReturn.SUCCESS
 
     def stop_serving(self, why: str) -> None:
@@ -355,7 +355,8 @@ class PolicyNode(LifecycleNode):
         self._watchdog = threading.Thread(target=self._watchdog_loop, args=(tick,), name="watchdog", daemon=True)
         self._watchdog.start()
 
-    def _destroy_entities(self) -> None:
+    def destroy_entities(self) -> None:
+        """The topics, services and the watchdog thread (cleanup, shutdown, and a stop before destroy_node)."""
         if self._watchdog is not None:
             self._watchdog_stop.set()
             self._watchdog.join()
@@ -693,6 +694,7 @@ def main(args=None) -> int:
         while not stop.is_set():
             executor.spin_once(timeout_sec=SPIN_PERIOD_S)
         node.stop_serving("stopped by a signal")
+        node.destroy_entities()  # the watchdog thread ends before the node and the context go
         executor.shutdown(timeout_sec=SHUTDOWN_GRACE_S / 2)
     finally:
         # DDS teardown has been seen to hang (README, "Known issue"): a stop must still end the process.
