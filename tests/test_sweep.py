@@ -23,6 +23,15 @@ def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
     assert len(SweepConfig.load("table1-paper").trials()) == 15 * 2 * 5
     assert len(SweepConfig.load("precision-cpu-small").trials()) == 8
     assert len(SweepConfig.load("tuning-cpu-small").trials()) == 2 * 8
+    comparison = SweepConfig.load("dmgdp-vs-dql")
+    assert len(comparison.trials()) == 3 * 2 * 3 and comparison.steps >= 30_000 and comparison.set["eval_episodes"] == 10
+    assert set(comparison.seeds).isdisjoint({0}), "the comparison reports on fresh seeds, not the tuning seed"
+    # seeds before columns: a worker taking trials in order finishes (dmgdp, dql) pairs first
+    assert [(p["seed"], p["algo"]) for p in comparison.trials()[:4]] == [(1, "dmgdp"), (1, "dql"), (2, "dmgdp"), (2, "dql")]
+    from dmgdp_core.sweep import shipped_sweeps
+
+    for name in shipped_sweeps():
+        SweepConfig.load(name).validate()  # every shipped config names only known algorithms and fields
     variants = {"dmgdp-gp1": {"algo": "dmgdp", "gp_weight": 1.0}, "dql": {"algo": "dql"}}
     config = SweepConfig(**{**TINY, "algos": [], "variants": variants, "grid": {"lam": [1.0, 2.0]}})
     config.validate()
