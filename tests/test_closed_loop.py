@@ -148,9 +148,12 @@ def test_a_killed_policy_node_fails_the_run_clearly_and_leaves_no_orphans(cheeta
     summary = json.loads(out.strip().splitlines()[-1])
     assert not summary["ok"]
     assert any("policy_node died" in p for p in summary["problems"]), summary["problems"]
-    assert any("no valid action" in p for p in summary["problems"]), summary["problems"]
-    # the partial episode is listed, not averaged into the return
-    assert len(summary["failed_episodes"]) == 1 and "no valid action" in summary["failed_episodes"][0]["reason"]
+    # killed mid-episode: an action is missing; killed between episodes: the new episode's reset is
+    # not confirmed. Either way the episode is listed as failed, not averaged into the return.
+    answers = ("no valid action", "no answer from the policy")
+    assert any(a in p for p in summary["problems"] for a in answers), summary["problems"]
+    assert len(summary["failed_episodes"]) == 1
+    assert any(a in summary["failed_episodes"][0]["reason"] for a in answers), summary["failed_episodes"]
     assert len(summary["returns"]) == len(summary["lengths"]) >= 1
     assert all(length == 1000 for length in summary["lengths"]), summary["lengths"]
     assert not _pids_with(str(log_dir)), "the bridge outlived the closed-loop command"

@@ -84,6 +84,7 @@ class BridgeNode(Node):
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
         self.summary_file = open(p["summary_path"], "a") if p["summary_path"] else None
         self.reset_client = self.create_client(Trigger, p["policy_reset_service"]) if p["policy_reset_service"] else None
+        self._reset_confirmed = False
 
         self._fresh: np.ndarray | None = None  # the valid action received since the last observation
         self._fresh_at = 0.0
@@ -138,16 +139,20 @@ class BridgeNode(Node):
 
     # ------------------------------------------------------------------ episodes
     def reset_policy(self) -> None:
-        """Tell the policy that a new episode starts (its OOD pair and last action are forgotten)."""
+        """Tell the policy that a new episode starts (its OOD pair and last action are forgotten). The
+        first call waits up to discovery_timeout_s for the service, later ones action_timeout_s."""
         if self.reset_client is None:
             return
-        timeout = self.p["discovery_timeout_s"]
-        if not self.reset_client.wait_for_service(timeout_sec=timeout):
-            raise EpisodeFailed(f"no service {self.p['policy_reset_service']} after {timeout} s")
+        name = self.p["policy_reset_service"]
+        wait = self.p["action_timeout_s"] if self._reset_confirmed else self.p["discovery_timeout_s"]
+        if not self.reset_client.wait_for_service(timeout_sec=wait):
+            raise EpisodeFailed(f"no answer from the policy: no service {name} within {wait} s")
         future = self.reset_client.call_async(Trigger.Request())
         rclpy.spin_until_future_complete(self, future, timeout_sec=self.p["action_timeout_s"])
         if not (future.done() and future.result().success):
-            raise EpisodeFailed(f"{self.p['policy_reset_service']} did not confirm the reset")
+            raise EpisodeFailed(f"no answer from the policy: {name} did not confirm the new episode "
+                                f"within {self.p['action_timeout_s']} s")
+        self._reset_confirmed = True
 
     def run_episode(self, episode: int) -> dict:
         seed = self.p["seed"] + episode
@@ -155,12 +160,16 @@ class BridgeNode(Node):
         total, steps, missed, rejected_before = 0.0, 0, 0, self.rejected
         terminated = truncated = False
         failure = None
+        try:
+            self.reset_policy()
+        except EpisodeFailed as exc:  # recorded as a failed episode, like a missing action
+            failure = str(exc)
         started = time.perf_counter()
         action = np.zeros(self.act_dim)  # realtime: applied until the first answer arrives
         period = 1.0 / self.p["realtime_rate_hz"] if self.p["realtime_rate_hz"] > 0 else self.dt
         next_tick = time.perf_counter() + period
         frames = [self.env.render()] if self.p["record_path"] and episode == 0 else None
-        while not (terminated or truncated):
+        while failure is None and not (terminated or truncated):
             sent = self._publish_observation(obs)
             if self.p["mode"] == "lockstep":
                 self._spin_until(sent + self.p["action_timeout_s"], stop_on_action=True)
@@ -216,11 +225,6 @@ class BridgeNode(Node):
         except EpisodeFailed as exc:
             failure = str(exc)
         for k in range(self.p["episodes"] if failure is None else 0):
-            try:
-                self.reset_policy()
-            except EpisodeFailed as exc:
-                failure = str(exc)
-                break
             summary = self.run_episode(k)
             episodes.append(summary)
             steps, wall = steps + summary["length"], wall + summary["wall_s"]
