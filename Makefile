@@ -46,8 +46,9 @@ test-fast: $(STAMP)
 	$(VENV)/bin/pytest tests -m "not ros and not ray and not slow" -q
 
 bench: $(STAMP)
-	$(VENV)/bin/dmgdp bench train-step --algo dmgdp --obs-dim 17 --act-dim 6 --batch 256
-	$(VENV)/bin/dmgdp bench train-step --algo dql --obs-dim 17 --act-dim 6 --batch 256
+	$(VENV)/bin/dmgdp bench train-step --algo dmgdp --obs-dim 17 --act-dim 6 --batch 256 --actor-update both
+	$(VENV)/bin/dmgdp bench train-step --algo dql --obs-dim 17 --act-dim 6 --batch 256 --actor-update both
+	$(VENV)/bin/dmgdp bench train-step --algo dql --obs-dim 17 --act-dim 6 --batch 256 --precision fp32 --compile both
 	$(VENV)/bin/dmgdp bench ros --model $(MODEL)
 	$(VENV)/bin/dmgdp bench closed-loop --model $(MODEL) --env HalfCheetah-v5 --realtime-episodes 3 --rate-hz 125
 
