@@ -14,7 +14,7 @@ from torch import nn
 
 from . import losses
 from .config import TrainConfig
-from .data import Batch
+from .replay import Batch
 from .networks import StackedDiscriminator, TwinCritic
 from .scores import auroc
 from .policies import make_policy

@@ -10,7 +10,8 @@ import torch
 
 from .agent import Agent
 from .config import TrainConfig
-from .data import Normalizer, ReplayBuffer, Transitions
+from .data import Normalizer, Transitions
+from .replay import ReplayBuffer
 
 
 def synthetic_transitions(obs_dim: int, act_dim: int, size: int = 100_000, episode_len: int = 1000,

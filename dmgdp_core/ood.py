@@ -51,7 +51,7 @@ def bench_ood(model: str, episodes: int = 3, seed: int = 0, env_id: str | None =
               max_episode_steps: int | None = None) -> dict:
     import gymnasium as gym  # the [sim] extra
 
-    from .data import load_dataset  # torch (the dataset loader): the training data's spread
+    from .data import load_dataset  # the [sim] extra (minari): the training data's spread
 
     runtime = PolicyRuntime(model, seed=seed, out_of_bounds="allow")  # the score itself, bounds included
     env_id = env_id or runtime.env_id

@@ -17,7 +17,8 @@ from .agent import Agent
 from .checkpoint import CheckpointError, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .config import TrainConfig
 from .plots import plot_learning_curves
-from .data import DatasetInfo, Normalizer, ReplayBuffer, Transitions, load_dataset
+from .data import DatasetInfo, Normalizer, Transitions, load_dataset
+from .replay import ReplayBuffer
 from .evaluate import TorchPolicy
 from .rollout import run_episodes
 from .scores import reference_scores

@@ -9,7 +9,8 @@ import torch
 from dmgdp_core.agent import Agent
 from dmgdp_core.bench import synthetic_transitions
 from dmgdp_core.config import ALGORITHMS, TrainConfig, parse_overrides, parse_task, task_preset
-from dmgdp_core.data import Normalizer, ReplayBuffer
+from dmgdp_core.data import Normalizer
+from dmgdp_core.replay import ReplayBuffer
 
 
 def small_config(algo: str, **kw) -> TrainConfig:

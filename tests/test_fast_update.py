@@ -14,7 +14,8 @@ import torch
 from dmgdp_core.agent import Agent
 from dmgdp_core.bench import synthetic_transitions
 from dmgdp_core.config import TrainConfig
-from dmgdp_core.data import Normalizer, ReplayBuffer
+from dmgdp_core.data import Normalizer
+from dmgdp_core.replay import ReplayBuffer
 from dmgdp_core.networks import mish
 from tests.reference_update import reference_update
 

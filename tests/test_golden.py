@@ -16,7 +16,8 @@ import torch
 from dmgdp_core.agent import Agent
 from dmgdp_core.bench import synthetic_transitions
 from dmgdp_core.config import TrainConfig
-from dmgdp_core.data import Normalizer, ReplayBuffer
+from dmgdp_core.data import Normalizer
+from dmgdp_core.replay import ReplayBuffer
 from export import contract as C
 
 GOLDEN = Path(__file__).parent / "golden" / "update_and_export.json"

@@ -14,10 +14,11 @@ LAYERS = [
     # torch-free: what a robot runs
     "export.contract", "dmgdp_core.config", "dmgdp_core.scores", "export.runtime", "dmgdp_core.rollout",
     "dmgdp_ros.observations", "dmgdp_ros.safety", "dmgdp_ros.sources", "dmgdp_core.processes", "dmgdp_core.dds",
+    "dmgdp_core.data",
     # the nodes: the runtime and what nodes need
     "dmgdp_ros.policy_node", "sim_bridge.bridge_node",
     # the trainer (torch)
-    "dmgdp_core.native", "dmgdp_core.losses", "dmgdp_core.data", "dmgdp_core.schedule", "dmgdp_core.networks",
+    "dmgdp_core.native", "dmgdp_core.losses", "dmgdp_core.replay", "dmgdp_core.schedule", "dmgdp_core.networks",
     "dmgdp_core.policies", "dmgdp_core.agent", "dmgdp_core.checkpoint", "dmgdp_core.plots", "dmgdp_core.evaluate",
     "dmgdp_core.train", "export.onnx_export",
     # tools
