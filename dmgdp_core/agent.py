@@ -146,7 +146,8 @@ class Agent(nn.Module):
     def actor_objective(self, b: Batch, fake: torch.Tensor | None, fake_next: torch.Tensor | None,
                         q_data: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
         """Eq. 17, to minimise: -alpha Q(s, pi(s)) - S_D + lambda * [D(s, pi(s)) / D(s, a)] * L_d.
-        fake, fake_next: pi(s), pi(s') with their graph through the chain, or None to sample them here.
+        fake, fake_next: pi(s), pi(s') with their graph through the chain, or None to sample them here;
+        with actor_update edp they are not used (the actor's actions come from its BC pass).
         Returns (loss, its terms, the confidence weight per sample)."""
         cfg, spec = self.config, self.config.spec
         if cfg.actor_update == "edp":  # EDP: pi(s) is a^0 predicted from the noised data action (same pass as L_d)
@@ -184,8 +185,6 @@ class Agent(nn.Module):
     def _update_actor(self, b: Batch, fake: torch.Tensor | None, fake_next: torch.Tensor | None,
                       q_data: torch.Tensor) -> dict[str, torch.Tensor]:
         cfg = self.config
-        if cfg.actor_update == "edp":
-            fake = fake_next = None  # the chain's samples served D; the actor's come from its BC pass
         loss, terms, weight = self.actor_objective(b, fake, fake_next, q_data)
         # Gradients for the actor only: the critic's and D's weight gradients of this loss are never used.
         params = list(self.actor.parameters())

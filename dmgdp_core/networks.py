@@ -13,6 +13,22 @@ from torch import nn
 from .native import mish_library
 
 
+def _native_forward(lib, x: torch.Tensor) -> torch.Tensor:
+    """mish(x) by the C kernel of `native/` for x's dtype (float32 or bfloat16)."""
+    x, y = x.contiguous(), torch.empty_like(x)
+    (lib.mish_forward_bf16 if x.dtype == torch.bfloat16 else lib.mish_forward)(x.data_ptr(), y.data_ptr(), x.numel())
+    return y
+
+
+def _native_backward(lib, x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """grad * mish'(x) by the C kernel (it recomputes e^x from x)."""
+    x, grad = x.contiguous(), grad.to(x.dtype).contiguous()
+    out = torch.empty_like(x)
+    (lib.mish_backward_bf16 if x.dtype == torch.bfloat16 else lib.mish_backward)(
+        x.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
+    return out
+
+
 class _MishFunction(torch.autograd.Function):
     """mish(x) = x tanh(softplus(x)), its derivative written out.
 
@@ -37,12 +53,9 @@ class _MishFunction(torch.autograd.Function):
             tanh_softplus = n.div_(n + 2.0)
             ctx.save_for_backward(xf, tanh_softplus)
             return (xf * tanh_softplus).to(x.dtype)
-        x = x.contiguous()
-        y = torch.empty_like(x)
-        (lib.mish_forward_bf16 if x.dtype == torch.bfloat16 else lib.mish_forward)(x.data_ptr(), y.data_ptr(), x.numel())
         # Only x is kept: the backward recomputes e^x, cheaper than writing and reading a second array.
         ctx.save_for_backward(x)
-        return y
+        return _native_forward(lib, x)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -53,11 +66,7 @@ class _MishFunction(torch.autograd.Function):
             slope = torch.addcmul(torch.ones_like(tsp), tsp, tsp, value=-1.0).mul_(x_sigmoid).add_(tsp)
             return slope.mul_(grad).to(grad.dtype)
         (x,) = ctx.saved_tensors
-        grad, out = grad.to(x.dtype).contiguous(), torch.empty_like(x)
-        lib = mish_library()
-        (lib.mish_backward_bf16 if x.dtype == torch.bfloat16 else lib.mish_backward)(
-            x.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
-        return out
+        return _native_backward(mish_library(), x, grad)
 
 
 _NATIVE_DTYPES = (torch.float32, torch.bfloat16)
@@ -67,20 +76,12 @@ _NATIVE_DTYPES = (torch.float32, torch.bfloat16)
 # keeps them: inductor's own Mish was slower than the C kernel here (reports/compile-cpu-small).
 @torch.library.custom_op("dmgdp::mish", mutates_args=())
 def _mish_op(x: torch.Tensor) -> torch.Tensor:
-    x, y = x.contiguous(), torch.empty_like(x)
-    lib = mish_library()
-    (lib.mish_forward_bf16 if x.dtype == torch.bfloat16 else lib.mish_forward)(x.data_ptr(), y.data_ptr(), x.numel())
-    return y
+    return _native_forward(mish_library(), x)
 
 
 @torch.library.custom_op("dmgdp::mish_backward", mutates_args=())
 def _mish_backward_op(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
-    x, grad = x.contiguous(), grad.to(x.dtype).contiguous()
-    out = torch.empty_like(x)
-    lib = mish_library()
-    (lib.mish_backward_bf16 if x.dtype == torch.bfloat16 else lib.mish_backward)(
-        x.data_ptr(), grad.data_ptr(), out.data_ptr(), x.numel())
-    return out
+    return _native_backward(mish_library(), x, grad)
 
 
 _mish_op.register_fake(lambda x: torch.empty_like(x))
