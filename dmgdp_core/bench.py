@@ -162,7 +162,7 @@ def print_bench(result: dict) -> None:
               f"median of {result['rounds']} rounds, {result['steps']} timed steps)")
     for name, prof in result.get("profile", {}).items():
         print(f"{name} profile, {prof['ms_per_step']:.1f} ms of op time per step (profiler on): "
-              + ", ".join(f"{name} {ms:.1f} ms ({ms / prof['ms_per_step']:.0%})" for name, ms in prof["groups_ms"].items()))
+              + ", ".join(f"{group} {ms:.1f} ms ({ms / prof['ms_per_step']:.0%})" for group, ms in prof["groups_ms"].items()))
         print("  top ops: " + ", ".join(f"{op} {ms:.2f} ms" for op, ms in prof["top_ops_ms"].items()))
         print(f"  matmuls: {prof['matmul_gflop_per_step']:.2f} GFLOP per step; at the {prof['matmul_peak_gflops']:.0f} GFLOP/s "
               f"of one {result['settings'][name]['precision']} 256^3 matmul here they alone allow at most {prof['matmul_bound_steps_per_s']:.0f} steps/s")

@@ -11,8 +11,8 @@ import json
 import os
 import shutil
 import subprocess
-import tempfile
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -88,7 +88,6 @@ class _Driver:
         while len(self.arrivals) < count + 1:
             rclpy.spin_once(self.node, timeout_sec=1.0)
         return np.asarray(self.arrivals[1:count + 1])
-
 
     def reload_gap(self, observation: np.ndarray, model: str | Path, rate_hz: float = 100.0,
                    around_s: float = 1.0) -> dict:

@@ -218,17 +218,20 @@ def _run_sequential(config: SweepConfig, sweep_dir: str | os.PathLike) -> dict:
     (sweep_dir / "runs").mkdir(parents=True, exist_ok=True)
     (sweep_dir / "sweep.json").write_text(json.dumps(config.__dict__, indent=2))
     failed = []
+    def finished(point) -> bool:
+        result = sweep_dir / "runs" / trial_name(point) / "result.json"
+        return result.exists() and bool(json.loads(result.read_text()).get("done"))
+
     for point in config.trials():
-        done = sweep_dir / "runs" / trial_name(point) / "result.json"
-        if done.exists() and json.loads(done.read_text()).get("done"):
+        if finished(point):
             continue
         with open(sweep_dir / "runs" / f"{trial_name(point)}.lock", "w") as claim:
             try:
                 fcntl.flock(claim, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 continue  # another worker trains it
-            if done.exists() and json.loads(done.read_text()).get("done"):
-                continue  # finished while this worker waited for its claim
+            if finished(point):
+                continue  # another worker finished it between the first look and the claim
             try:
                 train_trial(point, str(sweep_dir), config.steps, config.set)
             except Exception as exc:  # one failed trial does not stop the others; the count says it failed

@@ -12,6 +12,15 @@ class MalformedObservation(ValueError):
     """A message that cannot be read as an observation (wrong length, missing joints, ...)."""
 
 
+def joint_rows(index: dict[str, int], joints: list[str], what: str) -> list[int]:
+    """The rows of `joints` in a JointState whose names map to rows as `index`; `what` names the
+    message in the error when some are missing."""
+    missing = [j for j in joints if j not in index]
+    if missing:
+        raise MalformedObservation(f"{what} lacks joints {missing}")
+    return [index[j] for j in joints]
+
+
 def from_multi_array(msg) -> np.ndarray:
     return np.asarray(msg.data, dtype=np.float64)
 
@@ -46,10 +55,7 @@ class JointStateReader:
         if len(index) != len(msg.name):
             repeated = sorted({n for n in msg.name if list(msg.name).count(n) > 1})
             raise MalformedObservation(f"joint_state names joints {repeated} more than once")
-        missing = [j for j in self.joint_names if j not in index]
-        if missing:
-            raise MalformedObservation(f"joint_state lacks joints {missing}")
-        rows = [index[j] for j in self.joint_names]
+        rows = joint_rows(index, self.joint_names, "joint_state")
         parts = []
         for field in self.fields:
             values = getattr(msg, field)

@@ -215,9 +215,9 @@ class PolicyNode(LifecycleNode):
         unknown = sorted(set(self._parameter_overrides) - set(self._parameters))
         if unknown:
             raise ValueError(f"unknown parameter(s) {unknown}; this node takes {sorted(PARAMETERS)}")
-        for name, choices in (("mode", MODES), ("action_type", ACTION_TYPES), ("on_timeout", SAFE_ACTIONS), ("out_of_bounds", OUT_OF_BOUNDS),
-                              ("observation_type", OBSERVATION_TYPES), ("observation_qos", RELIABILITY),
-                              ("action_qos", ACTION_QOS)):
+        for name, choices in (("mode", MODES), ("action_type", ACTION_TYPES), ("on_timeout", SAFE_ACTIONS),
+                              ("out_of_bounds", OUT_OF_BOUNDS), ("observation_type", OBSERVATION_TYPES),
+                              ("observation_qos", RELIABILITY), ("action_qos", ACTION_QOS)):
             _choice(name, p[name], choices)
         for name, high in (("observation_timeout_s", MAX_PERIOD_S), ("rate_hz", MAX_RATE_HZ),
                            ("max_source_age_s", MAX_PERIOD_S), ("sync_slop_s", MAX_PERIOD_S),

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .observations import MalformedObservation
+from .observations import MalformedObservation, joint_rows
 
 SOURCE_TYPES = ("sensor_msgs/JointState", "nav_msgs/Odometry", "sensor_msgs/Imu", "std_msgs/Float64MultiArray")
 _FIELD = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*)(?:\[([^\]]*)\])?$")
@@ -53,10 +53,7 @@ class Field:
         values = np.asarray(value, dtype=np.float64)
         if self.path[-1] in _JOINT_FIELDS and hasattr(msg, "name"):
             index = {name: i for i, name in enumerate(msg.name)}
-            missing = [j for j in self.selector if j not in index]
-            if missing:
-                raise MalformedObservation(f"{'.'.join(self.path)}: the message lacks joints {missing}")
-            rows = [index[j] for j in self.selector]
+            rows = joint_rows(index, list(self.selector), f"{'.'.join(self.path)}: the message")
         else:
             rows = [int(i) for i in self.selector]
         if values.size <= max(rows):
