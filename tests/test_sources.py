@@ -58,3 +58,12 @@ def test_the_trigger_assembles_only_with_young_sources_within_the_slop():
         assembler.assemble(5.2)
     with pytest.raises(ValueError, match="more than once"):
         ObservationAssembler([parse_source("/j sensor_msgs/JointState position[a]")] * 2, 0.1, 0.02)
+
+
+def test_the_node_subscribes_to_every_declared_source_type():
+    from dmgdp_ros.policy_node import SOURCE_MESSAGES
+    from dmgdp_ros.sources import SOURCE_TYPES
+
+    assert set(SOURCE_MESSAGES) == set(SOURCE_TYPES)
+    for name, message in SOURCE_MESSAGES.items():
+        assert name.endswith("/" + message.__name__)
