@@ -91,32 +91,41 @@ class _Driver:
 
     def reload_gap(self, observation: np.ndarray, model: str | Path, rate_hz: float = 100.0,
                    around_s: float = 1.0) -> dict:
-        """Observations at `rate_hz` while the node reloads `model` (a parameter set): the longest gap
-        between two actions from `around_s` before the request until `around_s` after its answer."""
+        """Observations at `rate_hz` while the node reloads `model` (~/load_model, answered once the new
+        model serves): the longest gap between two actions from `around_s` before the call until
+        `around_s` after its answer."""
+        from rcl_interfaces.srv import SetParameters
         from rclpy.parameter import Parameter
-        from rclpy.parameter_client import AsyncParameterClient
 
         msg = Float64MultiArray(data=[float(v) for v in observation])
         timer = self.node.create_timer(1.0 / rate_hz, lambda: self.pub.publish(msg))
-        client = AsyncParameterClient(self.node, "policy_node")
+        client = self.node.create_client(SetParameters, "/policy_node/load_model")
         try:
-            if not client.wait_for_services(10.0):
-                raise RuntimeError("no parameter services on policy_node")
+            if not client.wait_for_service(10.0):
+                raise RuntimeError("no ~/load_model service on policy_node")
             self.arrivals.clear()
             _spin_for(self.node, around_s)
             requested = time.perf_counter()
-            future = client.set_parameters([Parameter("model_path", value=str(model))])
+            future = client.call_async(SetParameters.Request(
+                parameters=[Parameter("model_path", value=str(model)).to_parameter_msg()]))
             rclpy.spin_until_future_complete(self.node, future, timeout_sec=30.0)
             answered = time.perf_counter()
             if not (future.done() and future.result().results[0].successful):
-                raise RuntimeError(f"the node refused the reload of {model}")
+                reason = future.result().results[0].reason if future.done() else "no answer in 30 s"
+                raise RuntimeError(f"the node refused the reload of {model}: {reason}")
             _spin_for(self.node, around_s)
         finally:
             self.node.destroy_timer(timer)
-        gaps = np.diff(np.asarray(self.arrivals)) * 1e3
+            self.node.destroy_client(client)
+        arrivals = np.asarray(self.arrivals)
+        before = np.diff(arrivals[arrivals < requested]) * 1e3  # the same stream without a reload
+        during = np.diff(arrivals[arrivals >= requested - 1.0 / rate_hz]) * 1e3
+
+        def longest(gaps):
+            return float(gaps.max()) if gaps.size else float("nan")
         return {"reload_rate_hz": rate_hz, "reload_s": answered - requested,
-                "reload_max_gap_ms": float(gaps.max()) if gaps.size else float("nan"),
-                "reload_max_gap_periods": float(gaps.max() * rate_hz / 1e3) if gaps.size else float("nan")}
+                "reload_max_gap_ms": longest(during), "reload_max_gap_periods": longest(during) * rate_hz / 1e3,
+                "no_reload_max_gap_ms": longest(before)}
 
 
 def _spin_for(node, seconds: float) -> None:
@@ -187,7 +196,7 @@ def print_bench_ros(r: dict) -> None:
     print(f"  of which inference in the node: p50 {r['node_inference_p50_us']:.0f} us (its diagnostics)")
     print(f"reload of the model while observations arrive at {r['reload_rate_hz']:.0f} Hz: answered in "
           f"{r['reload_s'] * 1e3:.0f} ms, longest gap between actions {r['reload_max_gap_ms']:.1f} ms "
-          f"({r['reload_max_gap_periods']:.2f} periods)")
+          f"({r['reload_max_gap_periods']:.2f} periods; {r['no_reload_max_gap_ms']:.1f} ms in the second before)")
     print(f"timer mode at {r['timer_hz']:.0f} Hz, {r['timer_cycles']} cycles seen by a subscriber: "
           f"period p50 {r['timer_period_p50_us']:.0f} us, |jitter| p99 {r['timer_jitter_p99_us']:.0f} us")
     print(json.dumps(r))

@@ -93,7 +93,9 @@ def _toy(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from export.onnx_export import export_checkpoint
 
-    report = export_checkpoint(args.checkpoint, args.out, candidates=args.candidates, verify=args.verify)
+    joints = [j.strip() for j in args.action_joint_names.split(",")] if args.action_joint_names else None
+    report = export_checkpoint(args.checkpoint, args.out, candidates=args.candidates, verify=args.verify,
+                               action_joint_names=joints)
     diff = report.get("max_abs_action_diff")
     print(f"wrote {args.out}: {report['nodes']} nodes, K = {args.candidates}"
           + (f", verified against torch: max |action diff| = {diff:.2e}" if diff is not None else ""))
@@ -285,6 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=50,
                    help="K sampled actions, argmax over min-Q in the graph (the same default as eval)")
     p.add_argument("--verify", action="store_true", help="compare with torch first (max |diff| <= 1e-5)")
+    p.add_argument("--action-joint-names", metavar="J1,J2,..",
+                   help="the robot joint each action commands, in action order (default: the simulator's "
+                        "actuated joints); a node that names its joints must name these")
     p.set_defaults(func=_export)
 
     p = sub.add_parser("stamp-bounds", help="write the training data's observation bounds into a model exported "

@@ -80,3 +80,26 @@ def evaluate_model(path: str, episodes: int = 10, seed: int = 100, env_id: str |
         raise ValueError(f"model {path} names no environment; pass --env")
     return run_episodes(OnnxPolicy(runtime), env_id, episodes, seed, runtime.ref_scores,
                         max_episode_steps or runtime.max_episode_steps)
+
+
+def actuated_joint_names(env_id: str | None) -> list[str] | None:
+    """The joint each action dimension of a MuJoCo env drives, in action order (None where the env
+    cannot be made here or has no MuJoCo model): stamped into exported models for the node's check."""
+    if not env_id:
+        return None
+    try:
+        import gymnasium as gym
+        import mujoco
+
+        env = gym.make(env_id)
+    except Exception:  # not installed, not registered: the model simply carries no joint names
+        return None
+    try:
+        model = getattr(env.unwrapped, "model", None)
+        if not isinstance(model, mujoco.MjModel) or (model.actuator_trntype != mujoco.mjtTrn.mjTRN_JOINT).any():
+            return None  # a tendon or site actuator drives no single joint
+        joints = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, int(model.actuator_trnid[i, 0]))
+                  for i in range(model.nu)]
+        return joints if all(joints) else None
+    finally:
+        env.close()

@@ -50,6 +50,9 @@ META_OOD_THRESHOLD = "dmgdp.ood_threshold"  # default alarm threshold: the 1 % q
 # JSON {"low": [..], "high": [..]}: per-dimension observation bounds, the training data's min and max
 # widened by OBS_BOUNDS_MARGIN times their range on each side. Outside them the model knows nothing.
 META_OBS_BOUNDS = "dmgdp.observation_bounds"
+# JSON [name, ..]: the joint each action dimension commands, in action order (optional: the simulator's
+# actuated joints, or the robot's as given at export). A node that names its joints must name these.
+META_ACTION_JOINT_NAMES = "dmgdp.action_joint_names"
 OBS_BOUNDS_MARGIN = 3.0
 
 REQUIRED_META = (META_CONTRACT_VERSION, META_OBS_DIM, META_ACT_DIM, META_ACTION_LOW, META_ACTION_HIGH,

@@ -28,6 +28,7 @@ from torch import nn
 from dmgdp_core.checkpoint import agent_from_checkpoint, atomic_write
 from dmgdp_core.data import DatasetError, Normalizer, load_dataset
 from dmgdp_core.policies import DiffusionPolicy
+from dmgdp_core.rollout import actuated_joint_names
 from dmgdp_core.scores import reference_scores
 
 from . import contract as C
@@ -240,14 +241,19 @@ def observation_bounds(observations: np.ndarray, margin: float = C.OBS_BOUNDS_MA
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int = 1, verify: bool = False,
-                      verify_samples: int = 64, tolerance: float = 1e-5) -> dict:
-    """Write the ONNX model atomically; with `verify`, compare it with torch first and refuse a mismatch."""
+                      verify_samples: int = 64, tolerance: float = 1e-5,
+                      action_joint_names: list[str] | None = None) -> dict:
+    """Write the ONNX model atomically; with `verify`, compare it with torch first and refuse a mismatch.
+    The action joint names default to the simulator's actuated joints (none where it cannot be made)."""
     if candidates < 1:
         raise ExportError(f"candidates must be >= 1, got {candidates}")
     agent, payload = agent_from_checkpoint(checkpoint)
+    info = payload["dataset"]
+    joints = list(action_joint_names) if action_joint_names else actuated_joint_names(info.get("env_id"))
+    if joints is not None and (len(joints) != agent.act_dim or len(set(joints)) != len(joints) or not all(joints)):
+        raise ExportError(f"action joint names {joints} are not {agent.act_dim} distinct names, one per action")
     agent.eval()
     normalizer = Normalizer.from_dict(payload["normalizer"])
-    info = payload["dataset"]
     graph = build_graph(agent, normalizer, info["action_low"], info["action_high"], candidates)
     model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", OPSET)],
                                    producer_name="dmgdp")
@@ -269,6 +275,8 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
         C.META_REF_SCORES: json.dumps(reference_scores(info.get("env_id"), info.get("ref_min_score"),
                                                        info.get("ref_max_score"))),
     }
+    if joints:
+        meta[C.META_ACTION_JOINT_NAMES] = json.dumps(joints)
     if data is not None:
         meta[C.META_OBS_BOUNDS] = json.dumps(observation_bounds(data.observations))
     if quantiles:

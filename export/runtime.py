@@ -127,6 +127,14 @@ class PolicyRuntime:
         self.max_episode_steps = int(steps) if steps else None
         ref = json.loads(self.metadata.get(C.META_REF_SCORES) or "null")
         self.ref_scores = tuple(ref) if ref else None
+        try:
+            joints = json.loads(self.metadata.get(C.META_ACTION_JOINT_NAMES) or "null")
+        except ValueError:
+            joints = self.metadata[C.META_ACTION_JOINT_NAMES]
+        if joints is not None and (not isinstance(joints, list) or len(joints) != self.act_dim
+                                   or not all(isinstance(j, str) and j for j in joints)):
+            raise ModelError(f"model {self.path}: action joint names {joints!r} are not {self.act_dim} names")
+        self.action_joint_names = tuple(joints) if joints else None
 
     def _check_graph_shapes(self) -> None:
         """The metadata must describe the graph: every fixed dimension the graph declares is compared."""
@@ -230,6 +238,9 @@ class PolicyRuntime:
         if not (np.allclose(other.action_low, self.action_low) and np.allclose(other.action_high, self.action_high)):
             return (f"action bounds {other.action_low.tolist()}..{other.action_high.tolist()} differ from the "
                     f"serving model's {self.action_low.tolist()}..{self.action_high.tolist()}")
+        if self.action_joint_names and other.action_joint_names and other.action_joint_names != self.action_joint_names:
+            return (f"action joints {list(other.action_joint_names)} differ from the serving model's "
+                    f"{list(self.action_joint_names)}")
         return None
 
     def reset(self) -> None:

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.parameter import Parameter
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -156,13 +157,33 @@ class Probe:
         self.node.destroy_node()
 
 
-def set_model(probe: Probe, path) -> tuple[bool, str]:
-    client = AsyncParameterClient(probe.node, "policy_node")
+def load_model(probe: Probe, path, sha256: str | None = None, node: str = "policy_node") -> tuple[bool, str]:
+    """~/load_model: answers once the model serves, or why it was refused."""
+    parameters = [Parameter("model_path", value=str(path))]
+    if sha256 is not None:
+        parameters.append(Parameter("model_sha256", value=sha256))
+    request = SetParameters.Request(parameters=[p.to_parameter_msg() for p in parameters])
+    results = _call(probe, SetParameters, f"/{node}/load_model", request, timeout_s=30.0).results
+    assert len(results) == len(parameters) and len({(r.successful, r.reason) for r in results}) == 1
+    return results[0].successful, results[0].reason
+
+
+def set_parameters(probe: Probe, node: str = "policy_node", **values) -> tuple[bool, str]:
+    """One atomic parameter set; its answer (for a model: accepted, the load follows)."""
+    client = AsyncParameterClient(probe.node, node)
     assert client.wait_for_services(10.0)
-    future = client.set_parameters([Parameter("model_path", value=str(path))])
+    future = client.set_parameters_atomically([Parameter(k, value=v) for k, v in values.items()])
     rclpy.spin_until_future_complete(probe.node, future, timeout_sec=10.0)
-    result = future.result().results[0]
+    result = future.result().result
     return result.successful, result.reason
+
+
+def get_parameter(probe: Probe, name: str, node: str = "policy_node"):
+    client = AsyncParameterClient(probe.node, node)
+    assert client.wait_for_services(10.0)
+    future = client.get_parameters([name])
+    rclpy.spin_until_future_complete(probe.node, future, timeout_sec=10.0)
+    return parameter_value_to_python(future.result().values[0])
 
 
 def call_enable(probe: Probe, enabled: bool, node: str = "policy_node"):
@@ -173,12 +194,12 @@ def call_trigger(probe: Probe, service: str, node: str = "policy_node"):
     return _call(probe, Trigger, f"/{node}/{service}", Trigger.Request())
 
 
-def _call(probe: Probe, srv_type, name: str, request):
+def _call(probe: Probe, srv_type, name: str, request, timeout_s: float = 10.0):
     client = probe.node.create_client(srv_type, name)
     try:
         assert client.wait_for_service(timeout_sec=10.0), f"no service {name}"
         future = client.call_async(request)
-        rclpy.spin_until_future_complete(probe.node, future, timeout_sec=10.0)
+        rclpy.spin_until_future_complete(probe.node, future, timeout_sec=timeout_s)
         assert future.done(), f"{name} did not answer"
         return future.result()
     finally:

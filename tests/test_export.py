@@ -79,6 +79,22 @@ def test_metadata_says_how_the_model_was_made(checkpoint, tmp_path):
     assert len(meta[C.META_CHECKPOINT_SHA256]) == 64
     inputs = [i.name for i in onnx.load(str(out)).graph.input]
     assert inputs == list(C.INPUTS)
+    assert C.META_ACTION_JOINT_NAMES not in meta  # a synthetic dataset has no simulator to name joints
+
+
+def test_action_joint_names_come_from_the_simulator_or_the_caller(checkpoint, tmp_path):
+    from dmgdp_core.rollout import actuated_joint_names
+
+    assert actuated_joint_names("HalfCheetah-v5") == ["bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"]
+    assert actuated_joint_names("NoSuchEnv-v0") is None
+    out = tmp_path / "named.onnx"
+    run_cli("export", str(checkpoint), "--out", str(out), "--candidates", "1", "--action-joint-names", "hip, knee,ankle")
+    meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    assert json.loads(meta[C.META_ACTION_JOINT_NAMES]) == ["hip", "knee", "ankle"]
+    for joints in (["hip", "knee"], ["hip", "hip", "knee"]):
+        with pytest.raises(ExportError, match="3 distinct names"):
+            export_checkpoint(checkpoint, tmp_path / "bad.onnx", action_joint_names=joints)
+    assert not (tmp_path / "bad.onnx").exists()
 
 
 def test_export_is_atomic_and_refuses_what_it_cannot_export(tmp_path):

@@ -146,21 +146,9 @@ rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from tests.ros_helpers import NodeProcess, params, set_model  # noqa: E402
+from tests.ros_helpers import NodeProcess, load_model, params  # noqa: E402
 
 OBS = np.linspace(-1.0, 1.0, 7)
-
-
-def _set(probe, **values):
-    from rclpy.parameter import Parameter
-    from rclpy.parameter_client import AsyncParameterClient
-
-    client = AsyncParameterClient(probe.node, "policy_node")
-    assert client.wait_for_services(10.0)
-    future = client.set_parameters_atomically([Parameter(k, value=v) for k, v in values.items()])
-    rclpy.spin_until_future_complete(probe.node, future, timeout_sec=10.0)
-    result = future.result().result
-    return result.successful, result.reason
 
 
 BAD_PARAMETERS = [
@@ -226,11 +214,11 @@ def test_an_integer_rate_is_a_rate_and_a_pinned_model_reloads_only_with_its_hash
     probe.send(OBS)
     probe.idle(1.0)
     assert len(probe.actions) >= 2, node.log()
-    ok, reason = set_model(probe, models["k4"])  # another file under the old pin
+    ok, reason = load_model(probe, models["k4"])  # another file under the old pin
     assert not ok and "sha256" in reason
-    ok, reason = set_model(probe, models["k7"])
+    ok, reason = load_model(probe, models["k7"])
     assert not ok
-    ok, reason = _set(probe, model_path=models["k4"], model_sha256=PolicyRuntime(models["k4"]).sha256)
+    ok, reason = load_model(probe, models["k4"], sha256=PolicyRuntime(models["k4"]).sha256)
     assert ok, reason
     status = probe.status_where(lambda v: v["reloads"] == "1")
     assert status["model.model_sha256"] == PolicyRuntime(models["k4"]).sha256 and status["reloads_refused"] == "2"
@@ -240,7 +228,7 @@ def test_metadata_lies_are_refused_on_reload_and_the_node_keeps_serving(start, m
     node, probe = start(model_path=models["k1"])
     probe.request(OBS)
     for bad in ("n4", "k7", "garbled"):
-        ok, reason = set_model(probe, models[bad])
+        ok, reason = load_model(probe, models[bad])
         assert not ok, bad
     probe.request(OBS)
     assert node.alive() and probe.status_where(lambda v: v["reloads_refused"] == "3")["processed"] == "2"

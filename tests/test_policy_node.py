@@ -19,7 +19,8 @@ from sensor_msgs.msg import JointState  # noqa: E402
 
 from export.runtime import PolicyRuntime  # noqa: E402
 from tests.helpers import ROOT  # noqa: E402
-from tests.ros_helpers import NodeProcess, call_enable, call_trigger, params, set_model  # noqa: E402
+from tests.ros_helpers import (NodeProcess, call_enable, call_trigger, get_parameter, load_model,  # noqa: E402
+                               params, set_parameters)
 
 OBS = np.linspace(-1.0, 1.0, 7)
 
@@ -149,20 +150,71 @@ def test_joint_state_observations_are_reordered_by_joint_name(start, node_models
     assert probe.status_where(lambda v: v["dropped_malformed"] == "1")["processed"] == "1"
 
 
-def test_model_reload_swaps_a_compatible_model_and_refuses_the_rest(start, node_models):
+def test_load_model_swaps_a_compatible_model_and_refuses_the_rest(start, node_models):
     node, probe = start(model_path=node_models["k1"])
     probe.request(OBS)
-    ok, reason = set_model(probe, node_models["corrupt"])
+    ok, reason = load_model(probe, node_models["corrupt"])
     assert not ok and "corrupt.onnx" in reason
-    ok, reason = set_model(probe, node_models["obs5"])
+    ok, reason = load_model(probe, node_models["obs5"])
     assert not ok and "dims" in reason
     probe.request(OBS)  # the old model keeps serving
     assert probe.status_where(lambda v: True)["model.algo"] == "dmgdp"
-    ok, reason = set_model(probe, node_models["dql"])
+    assert get_parameter(probe, "model_path") == str(node_models["k1"])
+    ok, reason = load_model(probe, node_models["dql"])
     assert ok, reason
+    assert get_parameter(probe, "model_path") == str(node_models["dql"])  # the parameter names what serves
     probe.request(OBS)
     status = probe.status_where(lambda v: v["processed"] == "3")
     assert status["model.algo"] == "dql" and status["reloads"] == "1" and status["reloads_refused"] == "2"
+
+
+def test_a_model_parameter_is_accepted_at_once_and_put_back_when_the_load_is_refused(start, node_models):
+    node, probe = start(model_path=node_models["k1"])
+    probe.request(OBS)
+    ok, reason = set_parameters(probe, model_path=str(node_models["obs5"]))
+    assert ok, reason  # the set answers before the load: the executor never waits for it
+    status = probe.status_where(lambda v: v["reloads_refused"] == "1")
+    assert status["model_path"] == str(node_models["k1"])
+    deadline = time.monotonic() + 10
+    while get_parameter(probe, "model_path") != str(node_models["k1"]) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert get_parameter(probe, "model_path") == str(node_models["k1"])
+    assert "refused, still serving" in node.log()
+    ok, reason = set_parameters(probe, model_path=str(node_models["dql"]))
+    assert ok, reason
+    status = probe.status_where(lambda v: v["reloads"] == "1")
+    assert status["model.algo"] == "dql" and get_parameter(probe, "model_path") == str(node_models["dql"])
+    probe.request(OBS)
+
+
+def test_load_model_takes_only_the_model_parameters(start, node_models):
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    from tests.ros_helpers import _call
+
+    node, probe = start(model_path=node_models["k1"])
+    for parameters in ([], [Parameter("rate_hz", value=5.0)], [Parameter("model_path", value=3)]):
+        request = SetParameters.Request(parameters=[p.to_parameter_msg() for p in parameters])
+        results = _call(probe, SetParameters, "/policy_node/load_model", request).results
+        assert results and not any(r.successful for r in results), parameters
+        assert "load_model takes" in results[0].reason or "must be a str" in results[0].reason
+    probe.request(OBS)
+    assert node.alive()
+
+
+def test_the_models_joint_names_must_match_the_nodes(start, node_models, node_env, tmp_path):
+    joints = ["a0", "a1", "a2"]
+    node, probe = start(model_path=node_models["named"], action_joint_names=joints)
+    probe.request(OBS)
+    ok, reason = load_model(probe, node_models["renamed"])  # the same joints, in another order
+    assert not ok and "['a1', 'a0', 'a2']" in reason
+    ok, reason = load_model(probe, node_models["k1"])  # a model without names: dims and bounds decide
+    assert ok, reason
+    refused = NodeProcess("policy_node", params(model_path=node_models["renamed"], action_joint_names=joints),
+                          tmp_path / "renamed.log", env=node_env)
+    assert refused.proc.wait(60) == 1
+    assert "commands the joints ['a1', 'a0', 'a2']" in refused.log() and "Traceback" not in refused.log()
 
 
 def test_sigterm_stops_the_node_with_exit_code_0(ros, node_env, node_models, tmp_path):

@@ -81,3 +81,31 @@ def test_bad_model_files_are_refused_with_the_reason(model, tmp_path):
 def test_bad_observations_are_refused(model, bad, match):
     with pytest.raises(ObservationError, match=match):
         PolicyRuntime(model, seed=0).act(bad)
+
+
+def test_the_trial_inference_draws_no_noise_from_the_seeded_generator(model):
+    runtime = PolicyRuntime(model, seed=11)
+    obs = np.linspace(-1, 1, 7).astype(np.float32)[None]
+    noise = np.random.default_rng(11).standard_normal((1, runtime.candidates, runtime.n_timesteps + 1, 3),
+                                                      dtype=np.float32)
+    mid = ((runtime.action_low + runtime.action_high) / 2)[None]
+    want, _, _ = runtime.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise, C.PREV_OBSERVATION: obs,
+                                            C.PREV_ACTION: mid})
+    np.testing.assert_array_equal(runtime.act(obs[0]).action, want[0])  # the seed's first draw, not its second
+
+
+def test_action_joint_names_are_checked_and_compared(model, tmp_path):
+    def with_joints(name, joints):
+        copy = onnx.load(model)
+        onnx.helper.set_model_props(copy, {**{p.key: p.value for p in copy.metadata_props},
+                                           C.META_ACTION_JOINT_NAMES: joints})
+        onnx.save(copy, tmp_path / name)
+        return tmp_path / name
+
+    named = PolicyRuntime(with_joints("named.onnx", '["a", "b", "c"]'))
+    assert named.action_joint_names == ("a", "b", "c") and PolicyRuntime(model).action_joint_names is None
+    assert "differ" in named.compatible_with(PolicyRuntime(with_joints("other.onnx", '["c", "b", "a"]')))
+    assert named.compatible_with(PolicyRuntime(model)) is None  # no names on one side: dims and bounds decide
+    for bad in ('["a", "b"]', "a,b,c", '["a", "", "c"]'):
+        with pytest.raises(ModelError, match="action joint names"):
+            PolicyRuntime(with_joints("bad.onnx", bad))

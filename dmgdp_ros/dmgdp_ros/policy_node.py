@@ -16,7 +16,8 @@ counted, a non-finite action is never published, every action passes the command
 watchdog (steady time, a thread of its own: neither a stopped /clock nor a stuck
 inference silences it) disarms the node and repeats the safe action at the command rate until
 `~/enable` arms it again (or, with `auto_resume`, until observations return). `~/reset` starts a new
-episode. Only numpy and onnxruntime do the work here (through `export.runtime`): never torch.
+episode. `~/load_model` (or a `model_path` set) swaps in another model, loaded in a worker thread
+while the node keeps serving. Only numpy and onnxruntime do the work here (through `export.runtime`): never torch.
 """
 
 from __future__ import annotations
@@ -32,11 +33,15 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rcl_interfaces.srv import SetParameters
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
+from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64MultiArray, Header
@@ -196,7 +201,11 @@ class PolicyNode(LifecycleNode):
         # would give it a thread too, but it multiplied the node's round trip: README, "Benchmarks".)
         self._watchdog_stop = threading.Event()
         self._watchdog: threading.Thread | None = None
-        self._pending: PolicyRuntime | None = None  # a reload checked and accepted, swapped in after the set
+        self._loading: str | None = None  # the path the worker thread loads, if one does
+        self._loader: threading.Thread | None = None
+        self._loaded: tuple | None = None  # what the worker hands over: path, sha256, runtime or None, reason
+        self._load_waiters: list[Future] = []  # ~/load_model calls waiting for the load's outcome
+        self._load_done = self.create_guard_condition(self._on_model_loaded)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self.create_timer(self.p["diagnostics_period_s"], self._on_diagnostics)
@@ -278,12 +287,13 @@ class PolicyNode(LifecycleNode):
 
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
         self.destroy_entities()
-        self.runtime = None
+        self._wait_for_load("the node shut down while the model loaded")
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:
         self.stop_serving("shutting down")
         self.destroy_entities()
+        self._wait_for_load("the node shut down while the model loaded")
         return TransitionCallbackReturn.SUCCESS
 
     def stop_serving(self, why: str) -> None:
@@ -298,13 +308,32 @@ class PolicyNode(LifecycleNode):
 
     # ------------------------------------------------------------------ set-up
     def _load_model(self, path: str, sha256: str = "") -> PolicyRuntime:
-        # The runtime checks the file against itself (metadata vs graph, a trial inference) and its sha256.
+        """The runtime checks the file against itself (metadata vs graph, a trial inference that draws
+        no noise from the seeded generator) and its sha256; here it is checked against the node."""
         runtime = PolicyRuntime(path, seed=self.p["seed"], threads=self.p["threads"], expect_sha256=sha256 or None,
                                 out_of_bounds=self.p["out_of_bounds"])
         if self.p["candidates"] not in (0, runtime.candidates):
             raise ModelError(f"model {path} samples K = {runtime.candidates} candidates per action, "
                              f"the candidates parameter asks for {self.p['candidates']}")
+        named = self._named_action_joints()
+        if runtime.action_joint_names and named and list(runtime.action_joint_names) != named:
+            raise ModelError(f"model {path} commands the joints {list(runtime.action_joint_names)}, in this order; "
+                             f"the node commands {named}")
         return runtime
+
+    def _named_action_joints(self) -> list[str]:
+        """The joints this node says its actions command: action_joint_names, or joint_names where the
+        actions go to joints by name (joint_trajectory, hold_measured)."""
+        p = self.p
+        by_name = p["action_type"] == "joint_trajectory" or p["on_timeout"] == "hold_measured"
+        return list(p["action_joint_names"] or (p["joint_names"] if by_name else []))
+
+    def _wait_for_load(self, why: str) -> None:
+        """Cleanup and shutdown: a load in flight finishes (under a second) and is refused."""
+        if self._loader is not None:
+            self._loader.join()
+            self._loader = None
+        self._on_model_loaded(refuse=why)
 
     def _make_assembler(self) -> ObservationAssembler | None:
         if not self.p["observation_sources"]:
@@ -349,7 +378,11 @@ class PolicyNode(LifecycleNode):
         if p["mode"] == "timer":
             self._entities.append(self.create_timer(1.0 / p["rate_hz"], self._on_timer))
         self._entities += [self.create_service(SetBool, "~/enable", self._on_enable),
-                           self.create_service(Trigger, "~/reset", self._on_reset)]
+                           self.create_service(Trigger, "~/reset", self._on_reset),
+                           # its own group: the call waits for the load (a coroutine), and a waiting callback
+                           # holds its group, which must not be the one of the observations
+                           self.create_service(SetParameters, "~/load_model", self._on_load_model,
+                                               callback_group=MutuallyExclusiveCallbackGroup())]
         tick = min(p["observation_timeout_s"] / 5.0, WATCHDOG_TICK_S)
         self._watchdog_stop.clear()
         self._watchdog = threading.Thread(target=self._watchdog_loop, args=(tick,), name="watchdog", daemon=True)
@@ -510,42 +543,112 @@ class PolicyNode(LifecycleNode):
                                     f"it will not match. Set {which}_qos to match it", throttle_duration_sec=WARN_EVERY_S)
         return log
 
+    # ------------------------------------------------------------------ reloads
+    # A reload never blocks the executor: the new model is loaded, checked against itself and against
+    # the serving one, and warmed up in a worker thread (onnxruntime releases the GIL meanwhile); the
+    # worker then wakes the executor (a guard condition), which swaps it in between two callbacks.
+    # The parameters always name what serves: a refused path is put back, a loaded one written.
+    def _serving_request(self) -> tuple[str, str]:
+        return self.p["model_path"], self.p["model_sha256"]
+
+    def _requested(self, changed: dict) -> tuple[str, str]:
+        path = changed.get("model_path", self.get_parameter("model_path").value)
+        sha256 = changed.get("model_sha256", self.get_parameter("model_sha256").value)
+        return (_typed("model_path", path, ParameterType.PARAMETER_STRING),
+                _typed("model_sha256", sha256 or "", ParameterType.PARAMETER_STRING))
+
+    def _start_load(self, path: str, sha256: str) -> str | None:
+        """Start loading in the worker thread; None, or why not."""
+        if self.runtime is None:
+            return "not configured: configure loads the model that model_path names"
+        if self._loading is not None:
+            return f"a reload of {self._loading} is in progress: try again when it has answered"
+        self._loading = path
+        self._loader = threading.Thread(target=self._load_in_worker, args=(self.runtime, path, sha256),
+                                        name="model-loader", daemon=True)
+        self._loader.start()
+        return None
+
+    def _load_in_worker(self, serving: PolicyRuntime, path: str, sha256: str) -> None:
+        try:
+            candidate = self._load_model(path, sha256)
+            reason = serving.compatible_with(candidate)
+        except (ModelError, ValueError) as exc:
+            candidate, reason = None, str(exc)
+        except Exception as exc:  # whatever else a file can make onnxruntime raise: refused, never a crash
+            candidate, reason = None, f"{type(exc).__name__}: {exc}"
+        self._loaded = (path, sha256, None if reason else candidate, reason)
+        self._load_done.trigger()
+
+    def _on_model_loaded(self, refuse: str | None = None) -> None:
+        """On the executor, after the worker: swap or refuse, then answer whoever waits."""
+        if self._loaded is None:
+            return
+        (path, sha256, candidate, reason), self._loaded, self._loading = self._loaded, None, None
+        waiters, self._load_waiters = self._load_waiters, []
+        if refuse:
+            candidate, reason = None, refuse
+        if candidate is None:
+            self.counters["reloads_refused"] += 1
+            message = f"model {path} refused, still serving {self.p['model_path']}: {reason}"
+            self.get_logger().error(message)
+        else:
+            with self._lock:
+                self.runtime = candidate  # one reference swap: the next inference uses the new model
+            self.p.update(model_path=path, model_sha256=sha256)
+            self.counters["reloads"] += 1
+            message = f"now serving {path} ({candidate.provenance})"
+            self.get_logger().info(message)
+        if self.runtime is not None and self._requested({}) != self._serving_request():
+            # atomically: set one by one, the first would ask for a load of a mismatched pair
+            self.set_parameters_atomically([Parameter("model_path", value=self.p["model_path"]),
+                                            Parameter("model_sha256", value=self.p["model_sha256"])])
+        for waiter in waiters:
+            waiter.set_result((candidate is not None, message))
+
     def _on_set_parameters(self, params) -> SetParametersResult:
-        """A new model_path (and model_sha256, set together to change a pinned model) is loaded, checked
-        against itself and against the serving model; accepted only if all of that holds. The swap waits
-        for `_on_parameters_set`, after the whole set was accepted. The load runs on the executor: the
-        watchdog's thread keeps running, observations wait (README, "Benchmarks": the gap it leaves)."""
+        """model_path (and model_sha256, set together to change a pinned model): accepted at once when
+        typed right and no other reload is loading; the load follows (`_on_parameters_set`)."""
         changed = {p.name: p.value for p in params if p.name in RUNTIME_PARAMETERS}
         if not changed:
             return SetParametersResult(successful=True)
-        if self.runtime is None:  # not configured: configure loads whatever is set
-            self.p.update(changed)
-            return SetParametersResult(successful=True)
-        path = changed.get("model_path", str(self.runtime.path))
-        sha256 = changed.get("model_sha256", self.get_parameter("model_sha256").value)
         try:
-            path, sha256 = _typed("model_path", path, ParameterType.PARAMETER_STRING), \
-                _typed("model_sha256", sha256 or "", ParameterType.PARAMETER_STRING)
-            candidate = self._load_model(path, sha256)
-            reason = self.runtime.compatible_with(candidate)
-        except (ModelError, ValueError) as exc:
-            reason = str(exc)
-        if reason:
-            self.counters["reloads_refused"] += 1
-            self.get_logger().error(f"model {path} refused, still serving {self.runtime.path}: {reason}")
-            return SetParametersResult(successful=False, reason=reason)
-        self._pending = candidate
+            request = self._requested(changed)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if self.runtime is None:  # not configured: configure loads whatever is set
+            self.p.update(model_path=request[0], model_sha256=request[1])
+        elif request != self._serving_request() and self._loading is not None:
+            return SetParametersResult(successful=False, reason=f"a reload of {self._loading} is in progress")
         return SetParametersResult(successful=True)
 
     def _on_parameters_set(self, params) -> None:
-        candidate, self._pending = self._pending, None
-        if candidate is None:
+        if self.runtime is None or not any(p.name in RUNTIME_PARAMETERS for p in params):
             return
-        with self._lock:
-            self.runtime = candidate  # one reference swap: the next inference uses the new model
-        self.p.update(model_path=str(candidate.path), model_sha256=self.get_parameter("model_sha256").value)
-        self.counters["reloads"] += 1
-        self.get_logger().info(f"now serving {candidate.path} ({candidate.provenance})")
+        request = self._requested({})
+        if request != self._serving_request():
+            self._start_load(*request)
+
+    async def _on_load_model(self, request: SetParameters.Request, response: SetParameters.Response):
+        """~/load_model: model_path (and model_sha256) as in a parameter set, answered once the model
+        serves, or with why it was refused (the parameter set answers before the load)."""
+        names = [p.name for p in request.parameters]
+        try:
+            unknown = sorted(set(names) - set(RUNTIME_PARAMETERS))
+            if not names or unknown:
+                raise ValueError(f"load_model takes {list(RUNTIME_PARAMETERS)}, got {names}")
+            error = self._start_load(*self._requested({p.name: parameter_value_to_python(p.value)
+                                                        for p in request.parameters}))
+        except ValueError as exc:
+            error = str(exc)
+        if error is None:
+            waiter = Future()
+            self._load_waiters.append(waiter)
+            served, message = await waiter
+        else:
+            served, message = False, error
+        response.results = [SetParametersResult(successful=served, reason=message) for _ in names or [None]]
+        return response
 
     def _on_diagnostics(self) -> None:
         if self.runtime is None or not self._entities:
