@@ -166,7 +166,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
     from .closed_loop import print_summary, run_closed_loop
 
     result = run_closed_loop(args.model, args.env, args.episodes, args.mode, args.seed, args.max_episode_steps,
-                             args.action_timeout, args.log_dir, args.rate_hz, args.record, args.expect_sha256)
+                             args.action_timeout, args.log_dir, args.rate_hz, args.record, args.expect_sha256,
+                             args.record_bag)
     summary = result.summary()
     print_summary(summary)
     print(json.dumps(summary))
@@ -191,6 +192,18 @@ def _combine_datasets(args: argparse.Namespace) -> int:
     summary = combine(args.dataset_id, args.sources, args.root)
     print(f"combined {summary['dataset_id']}: {summary['transitions']} transitions in {summary['episodes']} episodes "
           "from " + ", ".join(f"{s['dataset_id']} ({s['transitions']}, return {s['return_mean']:.1f})" for s in summary["sources"]))
+    print(json.dumps(summary))
+    return 0
+
+
+def _bag2minari(args: argparse.Namespace) -> int:
+    from .bag import bag_to_minari
+
+    summary = bag_to_minari(args.bag, args.dataset_id, args.env, args.topic, args.root)
+    score = summary.get("normalized_score_mean")
+    print(f"wrote {summary['dataset_id']}: {summary['transitions']} transitions in {summary['episodes']} episodes "
+          f"of {summary['env_id']}, return {summary['return_mean']:.1f}"
+          + (f", normalised score {score:.1f}" if score is not None else ""))
     print(json.dumps(summary))
     return 0
 
@@ -333,7 +346,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", help="render episode 0 offscreen into this .mp4 or .gif")
     p.add_argument("--json", action=_JsonAlias)
     p.add_argument("--expect-sha256", help="refuse the model unless the file has this sha256 (the node's model_sha256)")
+    p.add_argument("--record-bag", metavar="DIR",
+                   help="record a rosbag2 (MCAP) of observations, actions, the bridge's transitions, /clock and "
+                        "the node's policy_info into DIR (for dmgdp bag2minari)")
     p.set_defaults(func=_closed_loop)
+
+    p = sub.add_parser("bag2minari", help="a closed-loop recording (closed-loop --record-bag) into a Minari dataset")
+    p.add_argument("bag", help="the rosbag2 directory")
+    p.add_argument("--dataset-id", required=True, help="Minari id of the new dataset")
+    p.add_argument("--env", help="Gymnasium env id (default: the one the bag names)")
+    p.add_argument("--topic", help="the transition topic (default: the one the bag names)")
+    p.add_argument("--root", help="datasets folder (default: MINARI_DATASETS_PATH)")
+    p.set_defaults(func=_bag2minari)
 
     p = sub.add_parser("sweep", help="a grid of training runs on Ray Tune (local, or a cluster with --address)")
     p.add_argument("config", help=f"sweep YAML, or a shipped name: {', '.join(shipped_sweeps())}")
@@ -404,7 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
 # Which extra provides a module a command needs (a robot install has [ros,sim] and no torch).
 EXTRAS = {"torch": "train", "ray": "train", "tensorboard": "train", "onnx": "train", "tqdm": "train",
           "matplotlib": "train", "yaml": "train", "gymnasium": "sim", "minari": "sim", "mujoco": "sim",
-          "imageio": "sim", "rclpy": "ros"}
+          "imageio": "sim", "rosbags": "sim", "rclpy": "ros"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,6 +8,7 @@ The policy node runs exactly as it would on a robot (event mode, the model's noi
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -20,10 +21,16 @@ import numpy as np
 
 from export.runtime import PolicyRuntime
 
+from .bag import META_ENV_ID, META_MODEL_SHA256, META_SEED, META_TRANSITION_TOPIC, BagRecorder
 from .processes import loopback_ros_env, start_child, stop_process
 from .rollout import evaluate_model
 
 BIN = Path(sys.executable).parent
+TRANSITION_TOPIC = "/transition"
+# what --record-bag records: the node's input and output, the bridge's steps, sim time, the node's info
+BAG_TOPICS = {"/observation": "std_msgs/msg/Float64MultiArray", "/action": "std_msgs/msg/Float64MultiArray",
+              TRANSITION_TOPIC: "std_msgs/msg/Float64MultiArray", "/clock": "rosgraph_msgs/msg/Clock",
+              "/policy_node/policy_info": "diagnostic_msgs/msg/DiagnosticArray"}
 
 
 class ClosedLoopError(RuntimeError):
@@ -56,7 +63,8 @@ class ClosedLoopResult:
 def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, mode: str = "lockstep",
                     seed: int = 0, max_episode_steps: int | None = None, action_timeout_s: float = 5.0,
                     log_dir: str | Path | None = None, rate_hz: float | None = None, record: str | Path | None = None,
-                    expect_sha256: str | None = None, echo=print) -> ClosedLoopResult:
+                    expect_sha256: str | None = None, record_bag: str | Path | None = None,
+                    echo=print) -> ClosedLoopResult:
     runtime = PolicyRuntime(model, expect_sha256=expect_sha256)  # refuses a bad model before any process starts
     env_id = env_id or runtime.env_id
     if not env_id:
@@ -84,6 +92,14 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
         bridge_cmd += ["-p", f"realtime_rate_hz:={float(rate_hz)}"]
     if record:  # rcl cannot parse an empty `-p name:=`
         bridge_cmd += ["-p", f"record_path:={Path(record).resolve()}"]
+    recorder = None
+    if record_bag:  # started before the nodes; the bridge waits for it on the transition topic
+        node_cmd += ["-p", "publish_info:=true"]
+        bridge_cmd += ["-p", f"transition_topic:={TRANSITION_TOPIC}"]
+        os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+        recorder = BagRecorder(record_bag, BAG_TOPICS, {
+            META_ENV_ID: env_id, META_MODEL_SHA256: runtime.sha256, META_SEED: str(seed),
+            META_TRANSITION_TOPIC: TRANSITION_TOPIC}, gate_topic=TRANSITION_TOPIC)
     echo(f"closed loop: {Path(model).name} on {env_id}, {episodes} episode(s), {mode}, seed {seed}, "
          f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {log_dir}")
     problems: list[str] = []
@@ -104,10 +120,23 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     records = [json.loads(line) for line in summary_path.read_text().splitlines()] if summary_path.exists() else []
     episodes_done = [r for r in records if r["type"] == "episode"]
     run = next((r for r in records if r["type"] == "run"), {})
+    if recorder is not None:
+        problems += _close_bag(recorder, run.get("steps", 0), echo)
     problems += [f"episode {e['episode']} failed: {e['reason']}" for e in episodes_done if e["failed"]]
     if run.get("reason") and not episodes_done:
         problems.append(run["reason"])
     return ClosedLoopResult(episodes_done, run, problems)
+
+
+def _close_bag(recorder: BagRecorder, steps: int, echo) -> list[str]:
+    """Wait (briefly) until the bag holds every transition the bridge published, then write it."""
+    complete = recorder.wait_for(TRANSITION_TOPIC, steps, timeout_s=10.0)
+    recorder.close()
+    counts = ", ".join(f"{topic} {recorder.counts[topic]}" for topic in BAG_TOPICS)
+    echo(f"bag {recorder.path}: {counts} messages")
+    if complete:
+        return []
+    return [f"the bag holds {recorder.counts[TRANSITION_TOPIC]} of the {steps} transitions the bridge published"]
 
 
 def _raise_interrupt(signum, frame):

@@ -14,7 +14,7 @@ LAYERS = [
     # torch-free: what a robot runs
     "export.contract", "dmgdp_core.config", "dmgdp_core.scores", "export.runtime", "dmgdp_core.rollout",
     "dmgdp_ros.observations", "dmgdp_ros.safety", "dmgdp_ros.sources", "dmgdp_core.processes", "dmgdp_core.dds",
-    "dmgdp_core.data",
+    "dmgdp_core.data", "dmgdp_core.transition_msg",
     # the nodes: the runtime and what nodes need
     "dmgdp_ros.policy_node", "sim_bridge.bridge_node",
     # the trainer (torch)
@@ -23,7 +23,8 @@ LAYERS = [
     "dmgdp_core.train", "export.onnx_export",
     # tools
     "dmgdp_core.bench", "dmgdp_core.bench_inference", "dmgdp_core.collect", "dmgdp_core.ood", "dmgdp_core.toy",
-    "dmgdp_core.sweep", "dmgdp_core.report", "dmgdp_core.bench_ros", "dmgdp_core.closed_loop", "dmgdp_core.cli",
+    "dmgdp_core.sweep", "dmgdp_core.report", "dmgdp_core.bench_ros", "dmgdp_core.bag", "dmgdp_core.closed_loop",
+    "dmgdp_core.cli",
 ]
 PACKAGES = ("dmgdp_core", "export", "dmgdp_ros", "sim_bridge")
 

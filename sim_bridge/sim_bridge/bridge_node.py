@@ -27,9 +27,10 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 
+from dmgdp_core import transition_msg
 from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos, wait_for_peer
 from dmgdp_core.scores import normalized_score, reference_scores
 
@@ -56,7 +57,11 @@ PARAMETERS = {
     "record_size": ([480, 360], "width and height of the recording"),
     "policy_reset_service": ("", "std_srvs/Trigger called before every episode, e.g. /policy_node/reset "
                                  "(the policy starts a new episode); empty: none"),
+    "transition_topic": ("", "publish every step (observation, action, reward, terminated, truncated, next "
+                             "observation: dmgdp_core.transition_msg) here, for recording; waits for a "
+                             "subscriber before the first episode. Empty: none"),
 }
+TRANSITION_DEPTH = 1000  # reliable, kept for a recorder that reads slower than the simulation for a while
 
 
 class EpisodeFailed(Exception):
@@ -82,6 +87,9 @@ class BridgeNode(Node):
         self.action_sub = self.create_subscription(Float64MultiArray, p["action_topic"], self._on_action, qos)
         self.summary_pub = self.create_publisher(String, p["summary_topic"], 10)
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
+        self.transition_pub = (self.create_publisher(Float64MultiArray, p["transition_topic"],
+                                                     keep_last_qos("reliable", TRANSITION_DEPTH))
+                               if p["transition_topic"] else None)
         self.summary_file = open(p["summary_path"], "a") if p["summary_path"] else None
         self.reset_client = self.create_client(Trigger, p["policy_reset_service"]) if p["policy_reset_service"] else None
         self._reset_confirmed = False
@@ -136,6 +144,18 @@ class BridgeNode(Node):
         if not wait_for_peer(self, self.obs_pub, self.action_sub, self.p["discovery_timeout_s"]):
             raise EpisodeFailed(f"no policy on {self.p['observation_topic']} -> {self.p['action_topic']} "
                                 f"after {self.p['discovery_timeout_s']} s")
+        if self.transition_pub is not None:  # a recording must not miss the first steps
+            deadline = time.perf_counter() + self.p["discovery_timeout_s"]
+            while self.transition_pub.get_subscription_count() == 0:
+                if time.perf_counter() > deadline:
+                    raise EpisodeFailed(f"no subscriber on {self.p['transition_topic']} after "
+                                        f"{self.p['discovery_timeout_s']} s")
+                rclpy.spin_once(self, timeout_sec=0.05)
+
+    def _publish_transition(self, episode: int, step: int, obs, action, reward, terminated, truncated, next_obs):
+        if self.transition_pub is not None:
+            self.transition_pub.publish(transition_msg.encode(Float64MultiArray, MultiArrayDimension, transition_msg.Transition(
+                episode, step, float(reward), bool(terminated), bool(truncated), obs, action, next_obs)))
 
     # ------------------------------------------------------------------ episodes
     def reset_policy(self) -> None:
@@ -186,7 +206,9 @@ class BridgeNode(Node):
                     missed += 1
                 else:
                     action = fresh
-            obs, reward, terminated, truncated, _ = self.env.step(action)
+            next_obs, reward, terminated, truncated, _ = self.env.step(action)
+            self._publish_transition(episode, steps, obs, action, reward, terminated, truncated, next_obs)
+            obs = next_obs
             total += float(reward)
             steps += 1
             self.sim_time += self.dt
