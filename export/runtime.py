@@ -257,17 +257,54 @@ class PolicyRuntime:
         else:
             prev_obs = obs if prev_observation is None else self._as_batch("prev_observation", prev_observation,
                                                                            self.obs_dim)
-            mid = np.tile((self.action_low + self.action_high) / 2, (len(obs), 1)).astype(np.float32)
-            prev_act = mid if prev_action is None else self._as_batch("prev_action", prev_action, self.act_dim)
-        noise = self.rng.standard_normal((len(obs), self.candidates, self.n_timesteps + 1, self.act_dim),
-                                         dtype=np.float32)
-        action, q, ood = self.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise,
-                                                 C.PREV_OBSERVATION: prev_obs, C.PREV_ACTION: prev_act})
-        # A non-finite output is never kept as the previous action (it would poison the next OOD pair),
-        # and a NaN OOD score, or any observation outside the bounds (even clipped), scores 0.
-        finite = np.isfinite(action).all(axis=1)
-        self._prev = (obs, action) if finite.all() else None
-        ood = np.where(np.isfinite(ood) & self.in_bounds(raw), ood, 0.0).astype(np.float32)
+            prev_act = (self._mid_action(len(obs)) if prev_action is None
+                        else self._as_batch("prev_action", prev_action, self.act_dim))
+        action, q, ood = self._run(raw, obs, prev_obs, prev_act, self._noise(self.rng, len(obs)))
+        # A non-finite output is never kept as the previous action (it would poison the next OOD pair).
+        self._prev = (obs, action) if np.isfinite(action).all() else None
         if np.ndim(observation) == 1:
             return PolicyOutput(action[0], float(q[0]), float(ood[0]))
         return PolicyOutput(action, q, ood)
+
+    def act_streams(self, streams: list["PolicyStream"], observations) -> PolicyOutput:
+        """One batched inference for several robots: row i is streams[i]'s, with that stream's own noise
+        and OOD pair, so a row's action never depends on the other rows (onnxruntime computes the rows
+        of a batch independently; a test compares each row with the stream served alone)."""
+        raw = self._as_batch("observation", observations, self.obs_dim)
+        if len(raw) != len(streams):
+            raise ObservationError(f"{len(raw)} observations for {len(streams)} streams")
+        obs = self._bounded(raw)
+        mid = self._mid_action(1)[0]
+        prev_obs = np.stack([s.prev[0] if s.prev is not None else o for s, o in zip(streams, obs)])
+        prev_act = np.stack([s.prev[1] if s.prev is not None else mid for s in streams])
+        noise = np.concatenate([self._noise(s.rng, 1) for s in streams])
+        action, q, ood = self._run(raw, obs, prev_obs, prev_act, noise)
+        for stream, o, a in zip(streams, obs, action):
+            stream.prev = (o, a) if np.isfinite(a).all() else None
+        return PolicyOutput(action, q, ood)
+
+    def _mid_action(self, rows: int) -> np.ndarray:
+        return np.tile((self.action_low + self.action_high) / 2, (rows, 1)).astype(np.float32)
+
+    def _noise(self, rng: np.random.Generator, rows: int) -> np.ndarray:
+        return rng.standard_normal((rows, self.candidates, self.n_timesteps + 1, self.act_dim), dtype=np.float32)
+
+    def _run(self, raw, obs, prev_obs, prev_act, noise):
+        action, q, ood = self.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise,
+                                                 C.PREV_OBSERVATION: prev_obs, C.PREV_ACTION: prev_act})
+        # A NaN OOD score, or any observation outside the bounds (even clipped), scores 0.
+        ood = np.where(np.isfinite(ood) & self.in_bounds(raw), ood, 0.0).astype(np.float32)
+        return action, q, ood
+
+
+class PolicyStream:
+    """One robot's side of serving: its noise generator and the previous (observation, action) of its
+    OOD pair. A fleet node serves many streams with one model (`act_streams`); a reload keeps them."""
+
+    def __init__(self, seed: int | None = None):
+        self.rng = np.random.default_rng(seed)
+        self.prev: tuple[np.ndarray, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        """A new episode, or a stream that went stale: the next OOD pair starts again."""
+        self.prev = None

@@ -109,3 +109,23 @@ def test_action_joint_names_are_checked_and_compared(model, tmp_path):
     for bad in ('["a", "b"]', "a,b,c", '["a", "", "c"]'):
         with pytest.raises(ModelError, match="action joint names"):
             PolicyRuntime(with_joints("bad.onnx", bad))
+
+
+def test_streams_served_in_one_batch_act_as_if_each_were_served_alone(model):
+    from export.runtime import PolicyStream
+
+    runtime = PolicyRuntime(model)
+    rng = np.random.default_rng(0)
+    together = [PolicyStream(seed) for seed in (1, 2, 3)]
+    alone = [PolicyStream(seed) for seed in (1, 2, 3)]
+    reference = PolicyRuntime(model, seed=2)  # a single robot's runtime with the second stream's seed
+    for step in range(4):
+        observations = rng.uniform(-1, 1, (3, 7)).astype(np.float32)
+        batch = runtime.act_streams(together, observations)
+        for i, stream in enumerate(alone):
+            row = runtime.act_streams([stream], observations[i:i + 1])
+            np.testing.assert_array_equal(batch.action[i], row.action[0])  # exactly: rows are independent
+            np.testing.assert_array_equal(batch.ood_score[i], row.ood_score[0])
+        np.testing.assert_array_equal(batch.action[1], reference.act(observations[1]).action)
+    together[0].reset()
+    assert together[0].prev is None and together[1].prev is not None
