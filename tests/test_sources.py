@@ -61,7 +61,7 @@ def test_the_trigger_assembles_only_with_young_sources_within_the_slop():
 
 
 def test_the_node_subscribes_to_every_declared_source_type():
-    from dmgdp_ros.policy_node import SOURCE_MESSAGES
+    from dmgdp_ros.robot import SOURCE_MESSAGES
     from dmgdp_ros.sources import SOURCE_TYPES
 
     assert set(SOURCE_MESSAGES) == set(SOURCE_TYPES)

@@ -5,6 +5,8 @@
   ros__parameters:
     model_path: models/halfcheetah-medium-dmgdp.onnx
     model_sha256: ""                # when set, any other file is refused (start-up and reloads)
+    robots: []                      # a fleet: one namespace per robot (relative topics go under it)
+    batch_window_s: 0.002           # fleet, event mode: how long an observation waits to share a batch
     autostart: true                 # false: wait for a lifecycle manager to configure and activate
     observation_topic: observation
     action_topic: action            # e.g. /forward_effort_controller/commands for ros2_control

@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import faulthandler
 import os
+import re
 import signal
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 
 import numpy as np
 import rclpy
@@ -35,43 +36,40 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rcl_interfaces.srv import SetParameters
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.duration import Duration
-from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
-from nav_msgs.msg import Odometry
-from sensor_msgs.msg import Imu, JointState
-from std_msgs.msg import Float64MultiArray, Header
+from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from dmgdp_core.dds import RELIABILITY, WARN_EVERY_S, keep_last_qos
-from export.runtime import (OUT_OF_BOUNDS, ModelError, NonFiniteObservation, ObservationError, OutOfBoundsObservation,
-                            PolicyRuntime)
+from export.runtime import OUT_OF_BOUNDS, ModelError, PolicyRuntime
 
-from .observations import OBSERVATION_TYPES, JointStateReader, MalformedObservation, from_multi_array
-from .safety import SAFE_ACTIONS, CommandLimits, safe_action
-from .sources import ObservationAssembler, StaleSource, parse_source
+from .observations import OBSERVATION_TYPES, JointStateReader, from_multi_array
+from .robot import MAX_RATE_HZ, Robot
+from .safety import SAFE_ACTIONS, CommandLimits
+from .sources import ObservationAssembler, parse_source
 
 MODES = ("event", "timer")
-SOURCE_MESSAGES = {"sensor_msgs/JointState": JointState, "nav_msgs/Odometry": Odometry, "sensor_msgs/Imu": Imu,
-                   "std_msgs/Float64MultiArray": Float64MultiArray}
 ACTION_TYPES = ("float64_multi_array", "joint_trajectory")
 ACTION_QOS = ("reliable", "best_effort")
-MAX_RATE_HZ = 10_000.0
 MAX_QOS_DEPTH = 1000
 MAX_PERIOD_S = 3600.0
-LATENCY_WINDOW = 1000  # inferences kept for the p50 / p99 in diagnostics
 WATCHDOG_TICK_S = 0.01  # the watchdog's resolution (steady time), at most timeout / 5
-RATE_SMOOTHING = 0.1  # event mode: the command period is an average of observation intervals
+ROBOT_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")  # one ROS namespace token
 
 # name: (default, type, description). Only model_path and model_sha256 may change while the node runs.
 PARAMETERS = {
     "model_path": ("", ParameterType.PARAMETER_STRING,
                    "exported DMGDP policy (.onnx); set at runtime to swap models (checked for compatibility)"),
+    "robots": ([], ParameterType.PARAMETER_STRING_ARRAY,
+               "fleet: one robot per namespace (topics /NAME/observation_topic -> /NAME/action_topic, services "
+               "~/NAME/enable and ~/NAME/reset), served by one batched inference; empty: a single robot"),
+    "batch_window_s": (0.002, ParameterType.PARAMETER_DOUBLE,
+                       "fleet, event mode: how long a robot's new observation may wait for the others' to share "
+                       "one inference (at once when every armed robot has one); 0: each robot on its own, >= 0"),
     "model_sha256": ("", ParameterType.PARAMETER_STRING,
                      "when set, the model file's sha256 must equal it (start-up and reloads; the model card lists it)"),
     "autostart": (True, ParameterType.PARAMETER_BOOL,
@@ -175,8 +173,8 @@ def _in_range(name: str, value, low, high, open_low: bool = False):
 
 class PolicyNode(LifecycleNode):
     """States: unconfigured (parameters checked) -> inactive (model loaded, topics up, silent) ->
-    active (armed: acts on observations). Disarmed while active (by ~/enable or a timeout), it repeats
-    the safe action at the command rate."""
+    active (armed: acts on observations). A robot disarmed while active (by ~/enable or a timeout)
+    repeats the safe action at the command rate. One Robot per served robot (`robot.py`)."""
 
     def __init__(self):
         super().__init__("policy_node")
@@ -189,13 +187,13 @@ class PolicyNode(LifecycleNode):
             self.destroy_node()
             raise
         self.runtime: PolicyRuntime | None = None
-        self.counters: Counter[str] = Counter()
-        self._latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.counters: Counter[str] = Counter()  # the node's own: reloads, QoS events (robots count the rest)
         # One lock for what the watchdog's thread shares with the others; never held during inference.
-        self._lock = threading.Lock()
-        self._active = self._armed = self._stale = self._holding = False
+        self.lock = threading.Lock()
+        self.active = False
+        self.robots: list[Robot] = []
+        self._pending: list[Robot] = []  # fleet, event mode: robots whose new observation waits for the batch
         self._entities: list = []
-        self._assembler: ObservationAssembler | None = None
         # The watchdog is a thread of its own on steady time (time.monotonic), not an executor callback:
         # neither a stopped /clock nor a stuck inference can silence it. (rclpy's MultiThreadedExecutor
         # would give it a thread too, but it multiplied the node's round trip: README, "Benchmarks".)
@@ -210,7 +208,6 @@ class PolicyNode(LifecycleNode):
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self.create_timer(self.p["diagnostics_period_s"], self._on_diagnostics)
 
-    # ------------------------------------------------------------------ parameters
     def _read_parameters(self) -> dict:
         p = {}
         for name, (default, ptype, description) in PARAMETERS.items():
@@ -237,6 +234,8 @@ class PolicyNode(LifecycleNode):
         _in_range("seed", p["seed"], 0, 2**63 - 1)
         _in_range("candidates", p["candidates"], 0, 1_000_000)
         _in_range("max_action_rate", p["max_action_rate"], 0.0, np.inf)
+        _in_range("batch_window_s", p["batch_window_s"], 0.0, MAX_PERIOD_S)
+        self._check_robots(p)
         if not p["model_path"]:
             raise ValueError("parameter model_path is required (an exported .onnx policy)")
         if p["action_type"] == "joint_trajectory" and not (p["action_joint_names"] or p["joint_names"]):
@@ -245,15 +244,28 @@ class PolicyNode(LifecycleNode):
             raise ValueError("on_timeout hold_measured needs observation_type joint_state (the measured positions)")
         return p
 
+    @staticmethod
+    def _check_robots(p: dict) -> None:
+        robots = list(p["robots"])
+        bad = [name for name in robots if not ROBOT_NAME.fullmatch(name)]
+        if bad:
+            raise ValueError(f"parameter robots: {bad} are not namespace names (a letter, then letters, digits, _)")
+        if len(set(robots)) != len(robots):
+            raise ValueError(f"parameter robots names {sorted({n for n in robots if robots.count(n) > 1})} more than once")
+        topics = [p["observation_topic"], p["action_topic"], *(spec.split()[0] for spec in p["observation_sources"]
+                                                              if spec.split())]
+        absolute = [t for t in topics if t.startswith(("/", "~"))]
+        if robots and absolute:
+            raise ValueError(f"parameter robots: the topics {absolute} must be relative (each robot's are under its "
+                             "namespace)")
+
     # ------------------------------------------------------------------ lifecycle transitions
     def on_configure(self, state: State) -> TransitionCallbackReturn:
-        """Load and check the model (a trial inference warms it up), then the topics and services."""
+        """Load and check the model (a trial inference warms it up), then the robots' topics and services."""
         p = self.p
         try:
             self.runtime = self._load_model(p["model_path"], p["model_sha256"])
             self.action_joints = list(p["action_joint_names"] or p["joint_names"])
-            self._read = self._make_reader()
-            self._assembler = self._make_assembler()
             self.limits = CommandLimits(self.runtime.action_low, self.runtime.action_high, p["action_min"],
                                         p["action_max"], p["max_action_rate"])
             if p["action_type"] == "joint_trajectory" and len(self.action_joints) != self.runtime.act_dim:
@@ -262,22 +274,25 @@ class PolicyNode(LifecycleNode):
             if p["on_timeout"] == "hold_measured" and len(self.action_joints) != self.runtime.act_dim:
                 raise ValueError(f"on_timeout hold_measured: {len(self.action_joints)} commanded joints "
                                  f"(action_joint_names, or joint_names), the model has {self.runtime.act_dim} actions")
+            # robot i's noise is seeded seed + i: it acts as a single-robot node with that seed would
+            self.robots = [Robot(self, name, p["seed"] + i) for i, name in enumerate(p["robots"] or [""])]
         except (ModelError, ValueError) as exc:
-            self.runtime = None
+            self.runtime, self.robots = None, []
             self.get_logger().fatal(f"cannot configure: {exc}")
             return TransitionCallbackReturn.FAILURE
-        self._reset_stream()
         self._create_entities()
+        fleet = f"{len(self.robots)} robots ({', '.join(p['robots'])}), " if p["robots"] else ""
         self.get_logger().info(
             f"configured: {self.runtime.path} ({self.runtime.provenance['algo']}, obs {self.runtime.obs_dim}, "
-            f"act {self.runtime.act_dim}, K = {self.runtime.candidates}) in {p['mode']} mode: "
+            f"act {self.runtime.act_dim}, K = {self.runtime.candidates}) in {p['mode']} mode: {fleet}"
             f"{p['observation_topic']} -> {p['action_topic']}")
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
-        with self._lock:
-            self._active = self._armed = True
-            self._stale = self._holding = False
+        with self.lock:
+            self.active = True
+            for robot in self.robots:
+                robot.armed, robot.stale, robot.holding = True, False, False
         self.get_logger().info("active: serving")
         return TransitionCallbackReturn.SUCCESS
 
@@ -287,7 +302,8 @@ class PolicyNode(LifecycleNode):
 
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
         self.destroy_entities()
-        self._wait_for_load("the node shut down while the model loaded")
+        self.runtime, self.robots = None, []
+        self._wait_for_load("the node was cleaned up while the model loaded")
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:
@@ -297,12 +313,12 @@ class PolicyNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def stop_serving(self, why: str) -> None:
-        """Disarm and publish the safe action once (deactivate, shutdown, a stop signal)."""
-        with self._lock:
-            was_active, self._active = self._active, False
-            self._armed = self._holding = False
+        """Disarm and publish the safe action once per robot (deactivate, shutdown, a stop signal)."""
+        with self.lock:
+            was_active, self.active = self.active, False
             if was_active:
-                self._publish(self._safe_action())
+                for robot in self.robots:
+                    robot.stop()
         if was_active:
             self.get_logger().info(f"{why}: published the safe action ({self.p['on_timeout']})")
 
@@ -334,8 +350,7 @@ class PolicyNode(LifecycleNode):
             self._loader.join()
             self._loader = None
         self._on_model_loaded(refuse=why)
-
-    def _make_assembler(self) -> ObservationAssembler | None:
+    def make_assembler(self) -> ObservationAssembler | None:
         if not self.p["observation_sources"]:
             return None
         # the assembled length is checked against the model's obs_dim on every observation (a sequence
@@ -343,7 +358,7 @@ class PolicyNode(LifecycleNode):
         return ObservationAssembler([parse_source(spec) for spec in self.p["observation_sources"]],
                                     self.p["max_source_age_s"], self.p["sync_slop_s"])
 
-    def _make_reader(self):
+    def make_reader(self):
         if self.p["observation_type"] == "float64_multi_array":
             return from_multi_array
         reader = JointStateReader(list(self.p["joint_names"]), list(self.p["joint_state_fields"]), self.action_joints)
@@ -354,35 +369,24 @@ class PolicyNode(LifecycleNode):
 
     def _create_entities(self) -> None:
         p = self.p
-        depth = p["qos_depth"]
-        action_type = JointTrajectory if p["action_type"] == "joint_trajectory" else Float64MultiArray
-        self.action_pub = self.create_publisher(
-            action_type, p["action_topic"], keep_last_qos(p["action_qos"], depth, "action_qos"),
-            event_callbacks=PublisherEventCallbacks(incompatible_qos=self._on_incompatible_qos("action")))
+        observation_qos = keep_last_qos(p["observation_qos"], p["qos_depth"], "observation_qos")
+        for robot in self.robots:
+            robot.create_entities(observation_qos, self.on_incompatible_qos("observation"))
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.info_pub = self.create_publisher(DiagnosticArray, "~/policy_info", depth) if p["publish_info"] else None
-        observation_qos = keep_last_qos(p["observation_qos"], depth, "observation_qos")
-        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos("observation"))
-        if self._assembler is not None:
-            subscriptions = [self.create_subscription(SOURCE_MESSAGES[source.type_name], source.topic,
-                                                      lambda msg, i=i: self._on_source(i, msg), observation_qos,
-                                                      event_callbacks=events)
-                             for i, source in enumerate(self._assembler.sources)]
-        else:
-            msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
-            subscriptions = [self.create_subscription(msg_type, p["observation_topic"], self._on_observation,
-                                                      observation_qos, event_callbacks=events)]
-        self._entities = [self.action_pub, self.diagnostics_pub, *subscriptions]
-        if self.info_pub is not None:
-            self._entities.append(self.info_pub)
+        self._entities = [self.diagnostics_pub,
+                          # its own group: the call waits for the load (a coroutine), and a waiting callback
+                          # holds its group, which must not be the one of the observations
+                          self.create_service(SetParameters, "~/load_model", self._on_load_model,
+                                              callback_group=MutuallyExclusiveCallbackGroup())]
+        if p["robots"]:  # the whole fleet at once, beside each robot's own
+            self._entities += [self.create_service(SetBool, "~/enable", self._on_enable_all),
+                               self.create_service(Trigger, "~/reset", self._on_reset_all)]
         if p["mode"] == "timer":
             self._entities.append(self.create_timer(1.0 / p["rate_hz"], self._on_timer))
-        self._entities += [self.create_service(SetBool, "~/enable", self._on_enable),
-                           self.create_service(Trigger, "~/reset", self._on_reset),
-                           # its own group: the call waits for the load (a coroutine), and a waiting callback
-                           # holds its group, which must not be the one of the observations
-                           self.create_service(SetParameters, "~/load_model", self._on_load_model,
-                                               callback_group=MutuallyExclusiveCallbackGroup())]
+        elif p["robots"] and p["batch_window_s"] > 0:  # one-shot: started by the first robot that waits
+            self._batch_timer = self.create_timer(p["batch_window_s"], self._flush)
+            self._batch_timer.cancel()
+            self._entities.append(self._batch_timer)
         tick = min(p["observation_timeout_s"] / 5.0, WATCHDOG_TICK_S)
         self._watchdog_stop.clear()
         self._watchdog = threading.Thread(target=self._watchdog_loop, args=(tick,), name="watchdog", daemon=True)
@@ -394,149 +398,104 @@ class PolicyNode(LifecycleNode):
             self._watchdog_stop.set()
             self._watchdog.join()
             self._watchdog = None
-        for entity in self._entities:
+        for entity in self._entities + [e for robot in self.robots for e in robot.entities]:
             destroy = {"Publisher": self.destroy_publisher, "Subscription": self.destroy_subscription,
                        "Timer": self.destroy_timer, "Service": self.destroy_service}[type(entity).__name__]
             destroy(entity)
         self._entities = []
+        for robot in self.robots:
+            robot.entities = []
 
-    def _reset_stream(self) -> None:
-        """A new episode: no previous observation (the OOD pair), no last action, no pending observation."""
-        self._latest = self._last_obs_time = None
-        self._latest_stamp, self._latest_sequence = None, 0  # the observation's header stamp, its number
-        self._new_observation = False
-        self._last_action = self._last_action_time = None
-        self._last_ood: float | None = None
-        self._outside_bounds = False
-        self._period_s = None  # event mode: the observed input period
-        if self.runtime is not None:
-            self.runtime.reset()
-        if self._assembler is not None:
-            self._assembler.reset()
-
-    # ------------------------------------------------------------------ callbacks
-    def _on_observation(self, msg) -> None:
-        self.counters["received"] += 1
-        if self.runtime is not None:
-            self._serve(lambda: self._read(msg), msg)
-
-    def _on_source(self, index: int, msg) -> None:
-        """One of several observation_sources: the first one triggers an observation."""
-        if index == 0:
-            self.counters["received"] += 1
-        if self.runtime is None:
+    # ------------------------------------------------------------------ acting
+    def request_inference(self, robot: Robot) -> None:
+        """Event mode: a robot's new observation. A single robot is served at once; a fleet batches the
+        robots whose observations arrive within batch_window_s (at once when every armed robot has one)."""
+        if not self.p["robots"] or self.p["batch_window_s"] <= 0:
+            self._infer([robot])
             return
-        try:
-            self._assembler.update(index, msg, time.monotonic())
-        except MalformedObservation as exc:
-            self._drop(exc)
-            return
-        if index == 0:
-            self._serve(lambda: self._assembler.assemble(time.monotonic()), msg)
+        if not self._pending:
+            self._batch_timer.reset()
+        if robot not in self._pending:
+            self._pending.append(robot)
+        if all(r in self._pending for r in self.robots if r.serving()):
+            self._flush()
 
-    def _drop(self, exc: Exception) -> None:
-        reason = ("dropped_out_of_bounds" if isinstance(exc, OutOfBoundsObservation)
-                  else "dropped_nonfinite" if isinstance(exc, NonFiniteObservation)
-                  else "dropped_stale_source" if isinstance(exc, StaleSource) else "dropped_malformed")
-        self.counters[reason] += 1
-        self.get_logger().warning(f"observation dropped ({self.counters[reason]} {reason} so far): {exc}",
-                                  throttle_duration_sec=WARN_EVERY_S)
-
-    def _serve(self, read, msg) -> None:
-        """read() -> the observation's values; checked, recorded, and acted on in event mode."""
-        try:
-            observation = self.runtime.validate_observation(read())
-        except (MalformedObservation, ObservationError) as exc:
-            self._drop(exc)
-            return
-        self._outside_bounds = not self.runtime.in_bounds(np.atleast_2d(observation))[0]
-        if self._outside_bounds:  # out_of_bounds clip or allow: served, counted, flagged
-            self.counters["served_out_of_bounds"] += 1
-        now = time.monotonic()
-        with self._lock:
-            if self._last_obs_time is not None:
-                interval = now - self._last_obs_time
-                self._period_s = interval if self._period_s is None else \
-                    (1 - RATE_SMOOTHING) * self._period_s + RATE_SMOOTHING * interval
-            self._latest, self._last_obs_time, self._new_observation = observation, now, True
-            self._latest_stamp = msg.header.stamp if hasattr(msg, "header") else None
-            self._latest_sequence = self.counters["received"]
-            if self._stale:
-                self._stale = False
-                if self.p["auto_resume"]:
-                    self._armed = True
-                self.get_logger().info("observations resumed" + ("" if self._armed else ": disarmed until ~/enable"))
-            serving = self._active and self._armed
-        if serving and self.p["mode"] == "event":
-            self._act(observation)
+    def _flush(self) -> None:
+        self._batch_timer.cancel()
+        pending, self._pending = self._pending, []
+        if pending:
+            self._infer(pending)
 
     def _on_timer(self) -> None:
-        with self._lock:
-            ready = self._active and self._armed and not self._stale and self._latest is not None
-            fresh, self._new_observation = self._new_observation, False
-            observation = self._latest
-        if not ready:
-            return
-        if fresh or self.p["resample"]:
-            self._act(observation)
-        elif self._last_action is not None:  # no new observation: the same command again, not new noise
-            with self._lock:
-                if self._active and self._armed and not self._stale:
-                    self._publish(self._last_action, safe=False)
+        """Timer mode: one batch over the robots with a new observation; the others repeat their last
+        command (or, with `resample`, infer again with new noise)."""
+        fresh, repeat = [], []
+        with self.lock:
+            for robot in self.robots:
+                if robot.serving() and robot.latest is not None:
+                    (fresh if robot.new_observation or self.p["resample"] else repeat).append(robot)
+                    robot.new_observation = False
+        for robot in repeat:
+            robot.repeat_last()
+        if fresh:
+            self._infer(fresh)
 
+    def _infer(self, robots: list[Robot]) -> None:
+        """One batched inference over `robots`' latest observations, each row with the robot's own stream."""
+        runtime = self.runtime  # a reload may swap it meanwhile: this inference finishes on this one
+        with self.lock:
+            robots = [r for r in robots if r.serving() and r.latest is not None]
+            requests = [(r.latest, r.latest_stamp, r.latest_sequence) for r in robots]
+        if not robots:
+            return
+        start = time.perf_counter()
+        try:
+            out = runtime.act_streams([r.stream for r in robots], np.stack([obs for obs, _, _ in requests]))
+        except Exception as exc:  # onnxruntime's own types, or anything else: the robots get the safe action
+            for robot in robots:
+                robot.inference_failed()
+            errors = sum(r.counters["inference_errors"] for r in self.robots)
+            self.get_logger().error(f"inference failed ({errors} so far), published the safe action "
+                                    f"({self.p['on_timeout']}): "
+                                    f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+                                    throttle_duration_sec=WARN_EVERY_S)
+            return
+        inference_us = (time.perf_counter() - start) * 1e6
+        for i, (robot, (_, stamp, sequence)) in enumerate(zip(robots, requests)):
+            robot.deliver(out.action[i], out.q_value[i], out.ood_score[i], inference_us, runtime, stamp, sequence)
+
+    # ------------------------------------------------------------------ safety
     def _watchdog_loop(self, tick_s: float) -> None:
         while not self._watchdog_stop.wait(tick_s):
             try:
-                self._on_watchdog()
+                now = time.monotonic()
+                with self.lock:
+                    if self.active:
+                        for robot in self.robots:
+                            robot.watchdog(now)
             except Exception as exc:  # e.g. a publisher destroyed under it at shutdown: never a traceback
                 if not self._watchdog_stop.is_set():
                     self.get_logger().error(f"watchdog: {exc}", throttle_duration_sec=WARN_EVERY_S)
 
-    def _on_watchdog(self) -> None:
-        """On steady time, in its own thread: the timeout, then the safe action at the command rate."""
-        now = time.monotonic()
-        with self._lock:
-            if not self._active or self._last_obs_time is None and not self._holding:
-                return
-            age_s = now - self._last_obs_time if self._last_obs_time is not None else 0.0
-            if not self._stale and self._last_obs_time is not None and age_s > self.p["observation_timeout_s"]:
-                self._stale, self._holding = True, True
-                if not self.p["auto_resume"]:
-                    self._armed = False
-                self.counters["timeouts"] += 1
-                self.runtime.reset()  # the next observation starts a new stream for the OOD pair
-                self._publish(self._safe_action())
-                self.get_logger().warning(
-                    f"no valid observation for {age_s:.2f} s: repeating the safe action ({self.p['on_timeout']}) "
-                    + ("until observations return" if self.p["auto_resume"] else "until ~/enable arms the node"))
-            elif self._holding and self._last_action_time is not None and \
-                    now - self._last_action_time >= self._command_period_s():
-                self._publish(self._safe_action())
-
-    def _on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
-        with self._lock:
-            if not self._active:
+    def _on_enable_all(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        with self.lock:
+            if not self.active:
                 response.success, response.message = False, "not active: activate the node first"
                 return response
-            self._armed = bool(request.data)
-            if not self._armed:
-                self._holding = True
-                self._publish(self._safe_action())
-            elif not self._stale:
-                self._holding = False
-        self.counters["enabled" if request.data else "disabled"] += 1
-        response.success, response.message = True, "armed" if request.data else "disarmed: repeating the safe action"
+            for robot in self.robots:
+                robot.enable(bool(request.data))
+        response.success = True
+        response.message = f"{len(self.robots)} robots " + ("armed" if request.data else "disarmed")
         self.get_logger().info(response.message)
         return response
 
-    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        with self._lock:
-            self._reset_stream()
-        self.counters["resets"] += 1
-        response.success, response.message = True, "new episode: previous observation and action forgotten"
+    def _on_reset_all(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        for robot in self.robots:
+            robot.on_reset(request, Trigger.Response())
+        response.success, response.message = True, f"new episode for {len(self.robots)} robots"
         return response
 
-    def _on_incompatible_qos(self, which: str):
+    def on_incompatible_qos(self, which: str):
         def log(event) -> None:
             self.counters[f"incompatible_qos_{which}"] += 1
             self.get_logger().error(f"{which} topic: a peer's QoS is incompatible (policy {event.last_policy_kind}); "
@@ -593,7 +552,7 @@ class PolicyNode(LifecycleNode):
             message = f"model {path} refused, still serving {self.p['model_path']}: {reason}"
             self.get_logger().error(message)
         else:
-            with self._lock:
+            with self.lock:
                 self.runtime = candidate  # one reference swap: the next inference uses the new model
             self.p.update(model_path=path, model_sha256=sha256)
             self.counters["reloads"] += 1
@@ -653,110 +612,16 @@ class PolicyNode(LifecycleNode):
     def _on_diagnostics(self) -> None:
         if self.runtime is None or not self._entities:
             return
-        level, message = DiagnosticStatus.OK, "serving"
-        threshold = self.runtime.ood_threshold
-        if not self._active:
-            message = "inactive: not serving"
-        elif self._last_obs_time is None:
-            message = "waiting for observations"
-        if threshold is not None and self._last_ood is not None and not self._last_ood >= threshold:  # NaN too
-            level, message = DiagnosticStatus.WARN, f"out of distribution: D = {self._last_ood:.3g} < {threshold:.3g}"
-        if self._outside_bounds:
-            level, message = DiagnosticStatus.WARN, f"observation outside the model's bounds ({self.p['out_of_bounds']})"
-        if self._active and not self._armed:
-            level, message = DiagnosticStatus.WARN, "disarmed: repeating the safe action until ~/enable"
-        if self._stale:
-            level, message = DiagnosticStatus.WARN, f"no observation for more than {self.p['observation_timeout_s']} s"
-        latency = np.percentile(self._latency_us, [50, 99]) if self._latency_us else (float("nan"),) * 2
-        values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
-                  **{k: str(self.counters[k]) for k in ("received", "processed", "dropped_malformed",
-                                                        "dropped_nonfinite", "dropped_out_of_bounds",
-                                                        "served_out_of_bounds", "dropped_stale_source", "safe_actions",
-                                                        "nonfinite_actions", "inference_errors", "timeouts",
-                                                        "reloads", "reloads_refused", "resets",
-                                                        "incompatible_qos_observation", "incompatible_qos_action")},
-                  "armed": str(self._active and self._armed).lower(),
-                  "ood_score": "" if self._last_ood is None else f"{self._last_ood:.6g}",
-                  "ood_threshold": "" if threshold is None else f"{threshold:.6g}",
-                  "model_path": str(self.runtime.path), "mode": self.p["mode"], "out_of_bounds": self.p["out_of_bounds"],
-                  **{f"model.{k}": v for k, v in self.runtime.provenance.items()}}
-        status = DiagnosticStatus(level=level, name=f"{self.get_fully_qualified_name()}: policy", message=message,
-                                  hardware_id=self.runtime.provenance["checkpoint_sha256"][:16],
-                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        model = {"model_path": str(self.runtime.path), "mode": self.p["mode"], "out_of_bounds": self.p["out_of_bounds"],
+                 **{f"model.{k}": v for k, v in self.runtime.provenance.items()}}
+        statuses = []
+        for robot in self.robots:
+            level, message, values = robot.status()
+            statuses.append(DiagnosticStatus(level=level, name=robot.label, message=message,
+                                             hardware_id=self.runtime.provenance["checkpoint_sha256"][:16],
+                                             values=[KeyValue(key=k, value=v) for k, v in {**values, **model}.items()]))
         header = Header(stamp=self.get_clock().now().to_msg())
-        self.diagnostics_pub.publish(DiagnosticArray(header=header, status=[status]))
-
-    # ------------------------------------------------------------------ acting
-    def _act(self, observation: np.ndarray) -> None:
-        runtime = self.runtime  # a reload may swap it meanwhile: this inference finishes on this one
-        stamp, sequence = self._latest_stamp, self._latest_sequence
-        start = time.perf_counter()
-        try:
-            out = runtime.act(observation)
-        except Exception as exc:  # onnxruntime's own types, or anything else: the robot gets the safe action
-            self.counters["inference_errors"] += 1
-            runtime.reset()
-            with self._lock:
-                if self._active:
-                    self._publish(self._safe_action())
-            self.get_logger().error(f"inference failed ({self.counters['inference_errors']} so far), published the "
-                                    f"safe action ({self.p['on_timeout']}): {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
-                                    throttle_duration_sec=WARN_EVERY_S)
-            return
-        inference_us = (time.perf_counter() - start) * 1e6
-        self._latency_us.append(inference_us)
-        self._last_ood = float(out.ood_score)
-        if not np.isfinite(out.action).all():
-            self.counters["nonfinite_actions"] += 1
-            self.get_logger().error("the model returned a non-finite action: not published",
-                                    throttle_duration_sec=WARN_EVERY_S)
-            return
-        with self._lock:
-            if not (self._active and self._armed and not self._stale):
-                return  # disarmed while it inferred (a timeout, ~/enable false, a stop): not sent
-            now = time.monotonic()
-            dt_s = None if self._last_action_time is None else now - self._last_action_time
-            self._holding = False
-            self._publish(self.limits.shape(out.action, self._last_action, dt_s), safe=False)
-        self.counters["processed"] += 1
-        if self.info_pub is not None:
-            self._publish_info(out, stamp, sequence, inference_us, runtime)
-
-    def _command_period_s(self) -> float:
-        """How often the safe action repeats: the timer's period, or the observed input period (event mode)."""
-        if self.p["mode"] == "timer":
-            return 1.0 / self.p["rate_hz"]
-        period = self._period_s or self.p["observation_timeout_s"] / 5.0
-        return float(np.clip(period, 1.0 / MAX_RATE_HZ, self.p["observation_timeout_s"]))
-
-    def _safe_action(self) -> np.ndarray:
-        measured = getattr(self._read, "measured_positions", None)
-        return safe_action(self.p["on_timeout"], self.limits, self._last_action, measured)
-
-    def _publish(self, action: np.ndarray, safe: bool = True) -> None:
-        """Called with the lock held."""
-        action = np.asarray(action, dtype=np.float64)
-        self._last_action, self._last_action_time = action, time.monotonic()
-        if safe:
-            self.counters["safe_actions"] += 1
-        if self.p["action_type"] == "joint_trajectory":
-            # one point, reached one command period from now (a zero header stamp: start at once); the
-            # controller's cmd_timeout then stops the joints if no newer command follows
-            period = Duration(nanoseconds=int(self._command_period_s() * 1e9)).to_msg()
-            point = JointTrajectoryPoint(positions=action.tolist(), time_from_start=period)
-            self.action_pub.publish(JointTrajectory(joint_names=self.action_joints, points=[point]))
-        else:
-            self.action_pub.publish(Float64MultiArray(data=action.tolist()))
-
-    def _publish_info(self, out, stamp, sequence: int, inference_us: float, runtime: PolicyRuntime) -> None:
-        """~/policy_info: which observation this action answers (its stamp and number) and what came with it."""
-        values = {"observation_sequence": str(sequence), "q_value": f"{float(out.q_value):.9g}",
-                  "ood_score": f"{float(out.ood_score):.9g}", "inference_us": f"{inference_us:.1f}",
-                  "model_sha256": runtime.sha256}
-        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{self.get_fully_qualified_name()}: action",
-                                  message="action", values=[KeyValue(key=k, value=v) for k, v in values.items()])
-        header = Header(stamp=stamp if stamp is not None else self.get_clock().now().to_msg())
-        self.info_pub.publish(DiagnosticArray(header=header, status=[status]))
+        self.diagnostics_pub.publish(DiagnosticArray(header=header, status=statuses))
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
