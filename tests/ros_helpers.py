@@ -99,12 +99,15 @@ def spin_until(node, condition, timeout: float) -> bool:
 class Probe:
     """The robot side of the node: publishes observations, collects actions and diagnostics."""
 
-    def __init__(self, joint_state: bool = False):
+    def __init__(self, joint_state: bool = False, namespace: str = ""):
+        """`namespace`: one robot of a fleet node (its topics under /namespace)."""
         self.node = rclpy.create_node(f"probe_{uuid.uuid4().hex[:8]}")
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.obs_pub = self.node.create_publisher(JointState if joint_state else Float64MultiArray, "observation", qos)
+        prefix = f"/{namespace}/" if namespace else ""
+        self.obs_pub = self.node.create_publisher(JointState if joint_state else Float64MultiArray,
+                                                  prefix + "observation", qos)
         self.actions: list[np.ndarray] = []
-        self.action_sub = self.node.create_subscription(Float64MultiArray, "action",
+        self.action_sub = self.node.create_subscription(Float64MultiArray, prefix + "action",
                                                         lambda m: self.actions.append(np.array(m.data)), qos)
         self.statuses: list[DiagnosticStatus] = []
         self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: self.statuses.extend(m.status), 10)

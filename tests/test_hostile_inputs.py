@@ -169,6 +169,10 @@ BAD_PARAMETERS = [
     (dict(max_action_rate=-1.0), "max_action_rate must be in [0"),
     (dict(observation_type="joint_state", joint_names=["a", "b", "a", "c", "d", "e", "f"],
           joint_state_fields=["position"]), "joint_names names ['a'] more than once"),
+    (dict(robots=["r1", "r1"]), "robots names ['r1'] more than once"),
+    (dict(robots=["r1", "2r"]), "['2r'] are not namespace names"),
+    (dict(robots=["r1"], action_topic="/arm/commands"), "['/arm/commands'] must be relative"),
+    (dict(robots=["r1"], batch_window_s=-0.1), "batch_window_s must be in [0"),
 ]
 
 

@@ -461,6 +461,7 @@ class PolicyNode(LifecycleNode):
                                     throttle_duration_sec=WARN_EVERY_S)
             return
         inference_us = (time.perf_counter() - start) * 1e6
+        self.counters["batches"] += 1
         for i, (robot, (_, stamp, sequence)) in enumerate(zip(robots, requests)):
             robot.deliver(out.action[i], out.q_value[i], out.ood_score[i], inference_us, runtime, stamp, sequence)
 

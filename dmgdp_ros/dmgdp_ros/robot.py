@@ -310,7 +310,7 @@ class Robot:
                                                     "dropped_stale_source", "safe_actions", "nonfinite_actions",
                                                     "inference_errors", "timeouts", "reloads", "reloads_refused",
                                                     "resets", "incompatible_qos_observation",
-                                                    "incompatible_qos_action")},
+                                                    "incompatible_qos_action", "batches")},
                   "armed": str(node.active and self.armed).lower(),
                   "ood_score": "" if self.last_ood is None else f"{self.last_ood:.6g}",
                   "ood_threshold": "" if threshold is None else f"{threshold:.6g}"}

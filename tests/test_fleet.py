@@ -1,0 +1,106 @@
+"""One policy node serving a fleet: each robot under its namespace, batched inference, and nothing
+of one robot (a bad message, a disarm, a timeout) reaching another's actions. Real DDS, real processes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from std_srvs.srv import SetBool  # noqa: E402
+
+from export.runtime import PolicyRuntime  # noqa: E402
+from tests.ros_helpers import NodeProcess, Probe, _call, call_trigger, params, spin_until  # noqa: E402
+
+ROBOTS = ["r0", "r1", "r2"]
+
+
+@pytest.fixture
+def fleet(ros, node_env, node_models, tmp_path):
+    """fleet(**parameters) -> (NodeProcess, {robot: Probe}), torn down after the test."""
+    started = []
+
+    def _start(**parameters):
+        parameters.setdefault("qos_depth", 10)
+        parameters.setdefault("observation_timeout_s", 60.0)
+        node = NodeProcess("policy_node", params(model_path=node_models["k4"], robots=ROBOTS, **parameters),
+                           tmp_path / f"fleet{len(started)}.log", env=node_env)
+        probes = {name: Probe(namespace=name) for name in ROBOTS}
+        started.append((node, probes))
+        for probe in probes.values():
+            probe.connect(node)
+        return node, probes
+
+    yield _start
+    for node, probes in started:
+        for probe in probes.values():
+            probe.close()
+        assert node.stop() == 0, node.log()
+
+
+def _robot_status(probe: Probe, robot: str, condition=lambda v: True) -> dict:
+    return probe.status_where(lambda v: v.get("robot") == robot and condition(v))
+
+
+def _all_answer(probes: dict, observations: dict, timeout: float = 10.0) -> dict:
+    """Send every robot its observation at once (one batch), then wait for each one's action."""
+    before = {name: len(probe.actions) for name, probe in probes.items()}
+    for name, obs in observations.items():
+        probes[name].send(obs)
+    any_probe = next(iter(probes.values()))
+    assert spin_until(any_probe.node, lambda: all(
+        (rclpy.spin_once(p.node, timeout_sec=0.0) or True) and len(p.actions) > before[n]
+        for n, p in probes.items() if n in observations), timeout), "not every robot got its action"
+    return {name: probes[name].actions[-1] for name in observations}
+
+
+def test_each_robot_of_a_fleet_gets_what_a_single_robot_node_with_its_seed_would_send(fleet, node_models):
+    node, probes = fleet(seed=5)
+    references = {name: PolicyRuntime(node_models["k4"], seed=5 + i) for i, name in enumerate(ROBOTS)}
+    rng = np.random.default_rng(0)
+    for step in range(3):
+        observations = {name: rng.uniform(-1, 1, 7) for name in ROBOTS}
+        actions = _all_answer(probes, observations)
+        for name in ROBOTS:
+            np.testing.assert_allclose(actions[name], references[name].act(observations[name]).action,
+                                       rtol=0, atol=1e-7)
+    # a robot's malformed message is its own: counted there, and the others are served as before
+    probes["r1"].send([1.0, 2.0])
+    assert _robot_status(probes["r1"], "r1", lambda v: v["dropped_malformed"] == "1")["processed"] == "3"
+    assert _robot_status(probes["r0"], "r0")["dropped_malformed"] == "0"
+    observations = {name: rng.uniform(-1, 1, 7) for name in ("r0", "r2")}
+    actions = _all_answer(probes, observations)
+    for name in ("r0", "r2"):
+        np.testing.assert_allclose(actions[name], references[name].act(observations[name]).action, rtol=0, atol=1e-7)
+
+
+def test_disarming_or_resetting_one_robot_leaves_the_others_serving(fleet, node_models):
+    node, probes = fleet(seed=0)
+    obs = np.linspace(-1, 1, 7)
+    _all_answer(probes, {name: obs for name in ROBOTS})
+    before = len(probes["r1"].actions)
+    assert _call(probes["r1"], SetBool, "/policy_node/r1/enable", SetBool.Request(data=False)).success
+    assert spin_until(probes["r1"].node, lambda: len(probes["r1"].actions) > before, 5.0)
+    np.testing.assert_array_equal(probes["r1"].actions[-1], np.zeros(3))  # its safe action
+    assert _robot_status(probes["r1"], "r1", lambda v: v["armed"] == "false")
+    assert _robot_status(probes["r0"], "r0")["armed"] == "true"  # any status after r1's disarm
+    probes["r0"].request(obs)  # r0 is still served
+    assert call_trigger(probes["r2"], "r2/reset").success
+    assert _robot_status(probes["r2"], "r2", lambda v: v["resets"] == "1")
+    assert _robot_status(probes["r0"], "r0")["resets"] == "0"
+    assert _call(probes["r0"], SetBool, "/policy_node/enable", SetBool.Request(data=True)).success  # all at once
+    assert _robot_status(probes["r1"], "r1", lambda v: v["armed"] == "true")
+
+
+def test_a_silent_robot_times_out_alone(fleet):
+    node, probes = fleet(observation_timeout_s=0.5)
+    obs = np.linspace(-1, 1, 7)
+    _all_answer(probes, {name: obs for name in ROBOTS})
+    for _ in range(15):  # r0 keeps streaming, r1 and r2 fall silent
+        probes["r0"].request(obs)
+        probes["r0"].idle(0.1)
+    status = _robot_status(probes["r1"], "r1", lambda v: v["timeouts"] == "1")
+    assert status["armed"] == "false" and status["level"] != 0
+    status = _robot_status(probes["r0"], "r0")
+    assert status["timeouts"] == "0" and status["armed"] == "true"
+    assert "r1: no valid observation" in node.log()
