@@ -14,6 +14,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,16 +64,25 @@ class ClosedLoopResult:
 def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, mode: str = "lockstep",
                     seed: int = 0, max_episode_steps: int | None = None, action_timeout_s: float = 5.0,
                     log_dir: str | Path | None = None, rate_hz: float | None = None, record: str | Path | None = None,
-                    expect_sha256: str | None = None, record_bag: str | Path | None = None,
-                    echo=print) -> ClosedLoopResult:
+                    expect_sha256: str | None = None, record_bag: str | Path | None = None, robots: int = 1,
+                    echo=print) -> ClosedLoopResult | FleetResult:
+    """One policy node and `robots` bridges. With several, the node serves them as a fleet (robot i
+    under /robot<i>, its noise seeded seed + i, its episodes reset with seed + i + k): robot i's returns
+    then equal those of a single-robot run with seed + i."""
     runtime = PolicyRuntime(model, expect_sha256=expect_sha256)  # refuses a bad model before any process starts
     env_id = env_id or runtime.env_id
     if not env_id:
         raise ValueError(f"model {model} names no environment; pass --env")
+    if robots < 1:
+        raise ValueError(f"--robots must be >= 1, got {robots}")
+    if record_bag and robots > 1:
+        raise ValueError("--record-bag records a single robot's run; leave --robots at 1")
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="dmgdp-closed-loop-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    summary_path = log_dir / "episodes.jsonl"
-    summary_path.unlink(missing_ok=True)
+    names = [f"robot{i}" for i in range(robots)] if robots > 1 else [""]
+    summary_paths = [log_dir / (f"episodes_{name}.jsonl" if name else "episodes.jsonl") for name in names]
+    for path in summary_paths:
+        path.unlink(missing_ok=True)
     env = loopback_ros_env()
     env.setdefault("MUJOCO_GL", "egl")  # offscreen rendering for --record (no display needed)
     ref = list(runtime.ref_scores) if runtime.ref_scores else [0.0]
@@ -80,52 +90,94 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                 "-p", f"seed:={seed}", "-p", "qos_depth:=1",
                 # lockstep pauses between episodes must not look like a dead robot
                 "-p", f"observation_timeout_s:={max(2.0 * action_timeout_s, 1.0)}"]
+    if robots > 1:
+        node_cmd += ["-p", f"robots:=[{','.join(names)}]"]
     if expect_sha256:  # the node checks the file itself too: it is what a robot would run
         node_cmd += ["-p", f"model_sha256:={expect_sha256}"]
-    bridge_cmd = [str(BIN / "sim_bridge"), "--ros-args", "-p", f"env_id:={env_id}", "-p", f"mode:={mode}",
-                  "-p", f"episodes:={episodes}", "-p", f"seed:={seed}",
-                  "-p", f"max_episode_steps:={max_episode_steps or runtime.max_episode_steps or 0}",
-                  "-p", f"summary_path:={summary_path}", "-p", f"action_timeout_s:={action_timeout_s}",
-                  "-p", f"ref_scores:=[{','.join(str(float(v)) for v in ref)}]",
-                  "-p", "policy_reset_service:=/policy_node/reset"]  # a new episode for the node too
-    if rate_hz is not None:  # else the bridge steps at the environment's control rate
-        bridge_cmd += ["-p", f"realtime_rate_hz:={float(rate_hz)}"]
-    if record:  # rcl cannot parse an empty `-p name:=`
-        bridge_cmd += ["-p", f"record_path:={Path(record).resolve()}"]
+
+    def bridge_cmd(i: int, name: str) -> list[str]:
+        command = [str(BIN / "sim_bridge"), "--ros-args", "-p", f"env_id:={env_id}", "-p", f"mode:={mode}",
+                   "-p", f"episodes:={episodes}", "-p", f"seed:={seed + i}",
+                   "-p", f"max_episode_steps:={max_episode_steps or runtime.max_episode_steps or 0}",
+                   "-p", f"summary_path:={summary_paths[i]}", "-p", f"action_timeout_s:={action_timeout_s}",
+                   "-p", f"ref_scores:=[{','.join(str(float(v)) for v in ref)}]",
+                   # a new episode for the node too
+                   "-p", f"policy_reset_service:=/policy_node/{name + '/' if name else ''}reset",
+                   # only one /clock: the bridges' sim times differ
+                   "-p", f"publish_clock:={'true' if i == 0 else 'false'}"]
+        if name:
+            command += ["-r", f"__ns:=/{name}", "-r", f"__node:=sim_bridge_{name}"]
+        if rate_hz is not None:  # else the bridge steps at the environment's control rate
+            command += ["-p", f"realtime_rate_hz:={float(rate_hz)}"]
+        if record and i == 0:  # rcl cannot parse an empty `-p name:=`
+            command += ["-p", f"record_path:={Path(record).resolve()}"]
+        if record_bag:
+            command += ["-p", f"transition_topic:={TRANSITION_TOPIC}"]
+        return command
+
     recorder = None
     if record_bag:  # started before the nodes; the bridge waits for it on the transition topic
         node_cmd += ["-p", "publish_info:=true"]
-        bridge_cmd += ["-p", f"transition_topic:={TRANSITION_TOPIC}"]
         os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
         recorder = BagRecorder(record_bag, BAG_TOPICS, {
             META_ENV_ID: env_id, META_MODEL_SHA256: runtime.sha256, META_SEED: str(seed),
             META_TRANSITION_TOPIC: TRANSITION_TOPIC}, gate_topic=TRANSITION_TOPIC)
-    echo(f"closed loop: {Path(model).name} on {env_id}, {episodes} episode(s), {mode}, seed {seed}, "
+    echo(f"closed loop: {Path(model).name} on {env_id}, {episodes} episode(s)"
+         + (f" x {robots} robots" if robots > 1 else "") + f", {mode}, seed {seed}, "
          f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {log_dir}")
     problems: list[str] = []
-    # SIGTERM (a supervisor stopping us) ends the run like Ctrl-C: the finally below stops both nodes.
+    # SIGTERM (a supervisor stopping us) ends the run like Ctrl-C: the finally below stops all nodes.
     # Killed outright, we cannot: the children then get SIGTERM from the kernel (start_child).
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-    with open(log_dir / "policy_node.log", "w") as node_log, open(log_dir / "sim_bridge.log", "w") as bridge_log:
+    with ExitStack() as logs:
+        node_log = logs.enter_context(open(log_dir / "policy_node.log", "w"))
         node = start_child(node_cmd, env=env, stdout=node_log, stderr=subprocess.STDOUT)
-        bridge = start_child(bridge_cmd, env=env, stdout=bridge_log, stderr=subprocess.STDOUT)
+        bridges = []
         try:
-            problems += _supervise(node, bridge, summary_path, echo)
+            for i, name in enumerate(names):
+                bridge_log = logs.enter_context(open(log_dir / f"sim_bridge{'_' + name if name else ''}.log", "w"))
+                bridges.append(start_child(bridge_cmd(i, name), env=env, stdout=bridge_log, stderr=subprocess.STDOUT))
+            problems += _supervise(node, bridges, summary_paths, names, echo)
         except KeyboardInterrupt:
             problems.append("interrupted")
         finally:
-            stop_process(bridge)
+            for bridge in bridges:
+                stop_process(bridge)
             stop_process(node)
             signal.signal(signal.SIGTERM, previous)
+    results = [_result(path, name) for path, name in zip(summary_paths, names)]
+    if recorder is not None:
+        problems += _close_bag(recorder, results[0].run.get("steps", 0), echo)
+    if robots == 1:
+        results[0].problems[:0] = problems
+        return results[0]
+    return FleetResult(names, results, problems)
+
+
+def _result(summary_path: Path, name: str) -> ClosedLoopResult:
     records = [json.loads(line) for line in summary_path.read_text().splitlines()] if summary_path.exists() else []
     episodes_done = [r for r in records if r["type"] == "episode"]
     run = next((r for r in records if r["type"] == "run"), {})
-    if recorder is not None:
-        problems += _close_bag(recorder, run.get("steps", 0), echo)
-    problems += [f"episode {e['episode']} failed: {e['reason']}" for e in episodes_done if e["failed"]]
+    who = f"{name}: " if name else ""
+    problems = [f"{who}episode {e['episode']} failed: {e['reason']}" for e in episodes_done if e["failed"]]
     if run.get("reason") and not episodes_done:
-        problems.append(run["reason"])
+        problems.append(who + run["reason"])
     return ClosedLoopResult(episodes_done, run, problems)
+
+
+@dataclass
+class FleetResult:
+    """A fleet's closed loop: one ClosedLoopResult per robot."""
+    names: list[str]
+    robots: list[ClosedLoopResult]
+    problems: list[str]
+
+    def summary(self) -> dict:
+        per_robot = [{"robot": name, **result.summary()} for name, result in zip(self.names, self.robots)]
+        problems = self.problems + [p for result in self.robots for p in result.problems]
+        returns = [r for s in per_robot for r in s["returns"]]
+        return {"robots": per_robot, "return_mean": float(np.mean(returns)) if returns else None,
+                "ok": not problems, "problems": problems}
 
 
 def _close_bag(recorder: BagRecorder, steps: int, echo) -> list[str]:
@@ -143,27 +195,35 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def _supervise(node: subprocess.Popen, bridge: subprocess.Popen, summary_path: Path, echo) -> list[str]:
-    """Wait for the bridge to finish; a policy node that dies first is a failure of the run."""
-    reported = 0
+def _supervise(node: subprocess.Popen, bridges: list[subprocess.Popen], summary_paths: list[Path],
+               names: list[str], echo) -> list[str]:
+    """Wait for the bridges to finish; a policy node that dies first is a failure of the run."""
+    reported = [0] * len(bridges)
+
+    def echo_new():
+        for i, path in enumerate(summary_paths):
+            reported[i] = _echo_new_episodes(path, reported[i], echo, names[i])
+
     while True:
-        reported = _echo_new_episodes(summary_path, reported, echo)
-        if bridge.poll() is not None:
-            _echo_new_episodes(summary_path, reported, echo)
-            return [] if bridge.returncode == 0 else [f"sim_bridge exited with code {bridge.returncode}"]
+        echo_new()
+        if all(bridge.poll() is not None for bridge in bridges):
+            echo_new()
+            return [f"sim_bridge{' ' + name if name else ''} exited with code {bridge.returncode}"
+                    for bridge, name in zip(bridges, names) if bridge.returncode != 0]
         if node.poll() is not None:
-            # give the bridge its action timeout to record the failed episode, then stop it
+            # give the bridges their action timeout to record the failed episode, then stop them
             problems = [f"policy_node died (exit code {node.returncode})"]
-            try:
-                bridge.wait(30)
-            except subprocess.TimeoutExpired:
-                pass
-            _echo_new_episodes(summary_path, reported, echo)
+            for bridge in bridges:
+                try:
+                    bridge.wait(30)
+                except subprocess.TimeoutExpired:
+                    pass
+            echo_new()
             return problems
         time.sleep(0.1)
 
 
-def _echo_new_episodes(path: Path, reported: int, echo) -> int:
+def _echo_new_episodes(path: Path, reported: int, echo, name: str = "") -> int:
     if not path.exists():
         return reported
     lines = path.read_text().splitlines()
@@ -171,13 +231,20 @@ def _echo_new_episodes(path: Path, reported: int, echo) -> int:
         record = json.loads(line)
         if record["type"] == "episode":
             score = record["normalized_score"]
-            echo(f"  episode {record['episode']}: return {record['return']:.1f}, length {record['length']}"
+            echo(f"  {name + ' ' if name else ''}episode {record['episode']}: return {record['return']:.1f}, length {record['length']}"
                  + (f", normalised score {score:.1f}" if score is not None else "")
                  + (f"  FAILED: {record['reason']}" if record["failed"] else ""))
     return len(lines)
 
 
 def print_summary(s: dict, echo=print) -> None:
+    if "robots" in s:  # a fleet: each robot's, then the problems of all
+        for robot in s["robots"]:
+            echo(f"{robot['robot']}:")
+            print_summary({**robot, "problems": []}, lambda line: echo("  " + line))
+        for problem in s["problems"]:
+            echo(f"problem: {problem}")
+        return
     if s["returns"]:
         score = s["normalized_score_mean"]
         echo(f"return {s['return_mean']:.1f} +- {s['return_std']:.1f} over {len(s['returns'])} episode(s)"

@@ -158,3 +158,15 @@ def test_a_killed_policy_node_fails_the_run_clearly_and_leaves_no_orphans(cheeta
     assert all(length == 1000 for length in summary["lengths"]), summary["lengths"]
     assert not _pids_with(str(log_dir)), "the bridge outlived the closed-loop command"
     assert not _pids_with(f"model_path:={cheetah_model}")
+
+
+def test_a_fleet_closed_loop_gives_each_robot_the_returns_of_its_own_single_robot_run(hopper_model, tmp_path):
+    proc, summary = closed_loop(hopper_model, "--episodes", "2", "--seed", "7", "--robots", "2", log_dir=tmp_path)
+    assert proc.returncode == 0 and summary["ok"], proc.stdout + proc.stderr
+    assert [r["robot"] for r in summary["robots"]] == ["robot0", "robot1"]
+    for i, robot in enumerate(summary["robots"]):
+        alone = json.loads(run_cli("eval", str(hopper_model), "--episodes", "2", "--seed", str(7 + i)).stdout
+                           .strip().splitlines()[-1])
+        np.testing.assert_allclose(robot["returns"], alone["returns"], rtol=1e-12, atol=1e-12)
+        assert robot["lengths"] == alone["lengths"] and robot["rejected"] == 0
+    assert "2 robots (robot0, robot1)" in (tmp_path / "policy_node.log").read_text()
