@@ -1,0 +1,152 @@
+"""`dmgdp bench ros --robots N --rate-hz R`: one fleet policy node against N single-robot nodes, in
+one run under the same load.
+
+Each simulated robot is a controller that wants one action per period: at each of its ticks it sends
+a new observation if its previous one has been answered; a tick that finds it still waiting is late
+(the robot then waits, so that every action answers exactly one observation and its round trip is
+exact). The robots' ticks are staggered evenly over the period, as unsynchronised robots are. The
+figures: per-robot round trip p50 / p99, the late fraction, actions per second, the serving
+processes' resident memory, and the highest total rate each set-up sustains (per-robot rates
+doubled from R while fewer than 0.1 % of the ticks are late).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray
+
+from export.runtime import PolicyRuntime
+
+from .processes import loopback_ros_env, stop_process
+
+QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+LATE_LIMIT = 0.001  # "holds the load": fewer late ticks than this fraction
+MAX_RATE_HZ = 1600.0  # per robot: the ramp stops here
+
+
+class _Fleet:
+    """N robots in this process: robot i publishes /r<i>/observation and reads /r<i>/action."""
+
+    def __init__(self, names: list[str], observation: np.ndarray):
+        self.node = rclpy.create_node(f"bench_fleet_{os.getpid()}")
+        self.msg = Float64MultiArray(data=[float(v) for v in observation])
+        self.pubs = [self.node.create_publisher(Float64MultiArray, f"/{n}/observation", QOS) for n in names]
+        self.subs = [self.node.create_subscription(Float64MultiArray, f"/{n}/action",
+                                                   lambda _, i=i: self._on_action(i), QOS)
+                     for i, n in enumerate(names)]
+        self.sent_at: list[float | None] = [None] * len(names)  # the unanswered observation's send time
+
+    def _on_action(self, i: int) -> None:
+        if self.sent_at[i] is not None:
+            self.rtts[i].append(time.perf_counter() - self.sent_at[i])
+            self.sent_at[i] = None
+
+    def wait_for_peers(self, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not all(p.get_subscription_count() > 0 and s.get_publisher_count() > 0
+                      for p, s in zip(self.pubs, self.subs)):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the serving nodes did not appear on DDS")
+            rclpy.spin_once(self.node, timeout_sec=0.05)
+        self.run(20.0, 0.5)  # warm-up: the first inferences and DDS paths
+
+    def run(self, rate_hz: float, seconds: float) -> dict:
+        n = len(self.pubs)
+        self.rtts: list[list[float]] = [[] for _ in range(n)]
+        self.sent_at = [None] * n
+        ticks, late = 0, 0
+        period = 1.0 / (rate_hz * n)  # one robot's tick after another: staggered over the period
+        start = time.perf_counter()
+        next_tick, k = start, 0
+        while next_tick - start < seconds:
+            while (wait := next_tick - time.perf_counter()) > 0:
+                rclpy.spin_once(self.node, timeout_sec=wait)
+            i = k % n
+            ticks += 1
+            if self.sent_at[i] is None:
+                self.sent_at[i] = time.perf_counter()
+                self.pubs[i].publish(self.msg)
+            else:
+                late += 1
+            k += 1
+            next_tick = start + k * period
+        answered = sum(len(r) for r in self.rtts)
+        rtts = np.concatenate([np.asarray(r) for r in self.rtts if r]) * 1e6 if answered else np.asarray([np.nan])
+        return {"rtt_p50_us": float(np.percentile(rtts, 50)), "rtt_p99_us": float(np.percentile(rtts, 99)),
+                "late_fraction": late / ticks, "actions_per_s": answered / seconds}
+
+    def close(self) -> None:
+        self.node.destroy_node()
+
+
+def _rss_mb(procs: list[subprocess.Popen]) -> float:
+    total_kb = 0
+    for proc in procs:
+        for line in Path(f"/proc/{proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                total_kb += int(line.split()[1])
+    return total_kb / 1024.0
+
+
+def _measure(fleet: _Fleet, procs: list[subprocess.Popen], robots: int, rate_hz: float, seconds: float) -> dict:
+    fleet.wait_for_peers()
+    result = fleet.run(rate_hz, seconds)
+    result["rss_mb"] = _rss_mb(procs)
+    rate, sustained = rate_hz, rate_hz * robots if result["late_fraction"] < LATE_LIMIT else 0.0
+    while sustained and rate * 2 <= MAX_RATE_HZ:
+        rate *= 2
+        if fleet.run(rate, min(seconds, 2.0))["late_fraction"] >= LATE_LIMIT:
+            break
+        sustained = rate * robots
+    result["max_rate_hz"] = sustained
+    return result
+
+
+def bench_fleet(model: str | Path, robots: int, rate_hz: float, seconds: float = 5.0) -> dict:
+    env = loopback_ros_env()
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+    names = [f"r{i}" for i in range(robots)]
+    observation = PolicyRuntime(model).reference_observation().astype(np.float64)
+    node = [str(Path(sys.executable).parent / "policy_node"), "--ros-args", "-p", f"model_path:={model}",
+            "-p", "observation_timeout_s:=3600.0"]
+    setups = {"fleet": [node + ["-p", f"robots:=[{','.join(names)}]"]],
+              "single": [node + ["-r", f"__ns:=/{n}"] for n in names]}
+    rclpy.init()
+    fleet = _Fleet(names, observation)
+    result = {"model": str(model), "robots": robots, "rate_hz": rate_hz, "seconds": seconds}
+    try:
+        for setup, commands in setups.items():
+            procs = [subprocess.Popen(c, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                     for c in commands]
+            try:
+                figures = _measure(fleet, procs, robots, rate_hz, seconds)
+            finally:
+                for proc in procs:
+                    stop_process(proc)
+            result.update({f"{setup}_{k}": v for k, v in figures.items()})
+    finally:
+        fleet.close()
+        rclpy.try_shutdown()
+    result["fleet_over_single_max_rate"] = (result["fleet_max_rate_hz"] / result["single_max_rate_hz"]
+                                            if result["single_max_rate_hz"] else None)
+    return result
+
+
+def print_bench_fleet(r: dict) -> None:
+    import json
+
+    print(f"{r['robots']} robots at {r['rate_hz']:g} Hz each ({r['seconds']:g} s, ticks staggered), "
+          "one fleet node vs one node per robot:")
+    for setup in ("fleet", "single"):
+        print(f"  {setup:6}  round trip p50 {r[f'{setup}_rtt_p50_us']:7.0f} us  p99 {r[f'{setup}_rtt_p99_us']:7.0f} us  "
+              f"late {100 * r[f'{setup}_late_fraction']:6.2f} %  {r[f'{setup}_actions_per_s']:6.0f} actions/s  "
+              f"RSS {r[f'{setup}_rss_mb']:6.0f} MB  sustains {r[f'{setup}_max_rate_hz']:6.0f} obs/s in all")
+    print(json.dumps(r))
