@@ -104,3 +104,18 @@ def test_a_silent_robot_times_out_alone(fleet):
     status = _robot_status(probes["r0"], "r0")
     assert status["timeouts"] == "0" and status["armed"] == "true"
     assert "r1: no valid observation" in node.log()
+
+
+def test_bench_ros_compares_a_fleet_node_with_single_robot_nodes(ros, node_models):
+    import json
+
+    from tests.helpers import run_cli
+
+    proc = run_cli("bench", "ros", "--model", str(node_models["k1"]), "--robots", "2", "--rate-hz", "20",
+                   "--seconds", "1", timeout=300)
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    for setup in ("fleet", "single"):
+        for key in ("rtt_p50_us", "rtt_p99_us", "late_fraction", "max_rate_hz", "rss_mb", "actions_per_s"):
+            assert np.isfinite(result[f"{setup}_{key}"]), (setup, key, result)
+        assert result[f"{setup}_actions_per_s"] > 0 and result[f"{setup}_rss_mb"] > 10
+    assert result["single_rss_mb"] > result["fleet_rss_mb"]  # two processes against one

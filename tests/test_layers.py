@@ -16,14 +16,14 @@ LAYERS = [
     "dmgdp_ros.observations", "dmgdp_ros.safety", "dmgdp_ros.sources", "dmgdp_core.processes", "dmgdp_core.dds",
     "dmgdp_core.data", "dmgdp_core.transition_msg",
     # the nodes: the runtime and what nodes need
-    "dmgdp_ros.policy_node", "sim_bridge.bridge_node",
+    "dmgdp_ros.robot", "dmgdp_ros.policy_node", "sim_bridge.bridge_node",
     # the trainer (torch)
     "dmgdp_core.native", "dmgdp_core.losses", "dmgdp_core.replay", "dmgdp_core.schedule", "dmgdp_core.networks",
     "dmgdp_core.policies", "dmgdp_core.agent", "dmgdp_core.checkpoint", "dmgdp_core.plots", "dmgdp_core.evaluate",
     "dmgdp_core.train", "export.onnx_export",
     # tools
     "dmgdp_core.bench", "dmgdp_core.bench_inference", "dmgdp_core.collect", "dmgdp_core.ood", "dmgdp_core.toy",
-    "dmgdp_core.sweep", "dmgdp_core.report", "dmgdp_core.bench_ros", "dmgdp_core.bag", "dmgdp_core.closed_loop",
+    "dmgdp_core.sweep", "dmgdp_core.report", "dmgdp_core.bench_ros", "dmgdp_core.bench_fleet", "dmgdp_core.bag", "dmgdp_core.closed_loop",
     "dmgdp_core.cli",
 ]
 PACKAGES = ("dmgdp_core", "export", "dmgdp_ros", "sim_bridge")
