@@ -216,7 +216,8 @@ def _bag2minari(args: argparse.Namespace) -> int:
 def _collect(args: argparse.Namespace) -> int:
     from .collect import collect
 
-    summary = collect(args.env, args.dataset_id, args.transitions, args.model, args.seed, args.root, args.max_episode_steps)
+    summary = collect(args.env, args.dataset_id, args.transitions, args.model, args.seed, args.root,
+                      args.max_episode_steps, args.controller, args.noise)
     score = summary.get("normalized_score_mean")
     print(f"recorded {summary['dataset_id']}: {summary['transitions']} transitions in {summary['episodes']} episodes "
           f"of {summary['policy']}, return {summary['return_mean']:.1f}"
@@ -327,6 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transitions", "--steps", dest="transitions", type=int, required=True, action=_renamed("--steps"),
                    help="at least this many transitions (whole episodes)")
     p.add_argument("--model", help="exported .onnx policy (default: uniform random actions)")
+    p.add_argument("--controller", choices=["model", "waypoint"], default="model",
+                   help="model: --model or random actions; waypoint: PointMaze's planner + PD expert (D4RL maze2d)")
+    p.add_argument("--noise", type=float, default=0.5, help="waypoint: std of the Gaussian action noise")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-episode-steps", type=int)
     p.add_argument("--root", help="datasets folder (default: MINARI_DATASETS_PATH)")
@@ -438,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
 # Which extra provides a module a command needs (a robot install has [ros,sim] and no torch).
 EXTRAS = {"torch": "train", "ray": "train", "tensorboard": "train", "onnx": "train", "tqdm": "train",
           "matplotlib": "train", "yaml": "train", "gymnasium": "sim", "minari": "sim", "mujoco": "sim",
-          "imageio": "sim", "rosbags": "sim", "rclpy": "ros"}
+          "imageio": "sim", "rosbags": "sim", "gymnasium_robotics": "sim", "rclpy": "ros"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,6 +10,7 @@ import numpy as np
 
 from export.runtime import PolicyRuntime
 
+from .goals import WaypointController, is_goal_env, register_envs
 from .rollout import OnnxPolicy
 from .scores import normalized_score, reference_scores
 
@@ -33,14 +34,19 @@ def _datasets_root(root: str | os.PathLike | None):
 
 def record_dataset(env_id: str, dataset_id: str, steps: int, policy: Callable[[np.ndarray], np.ndarray] | None = None,
                    seed: int = 0, root: str | os.PathLike | None = None, max_episode_steps: int | None = None,
-                   description: str = "recorded by dmgdp", algorithm_name: str | None = None):
+                   description: str = "recorded by dmgdp", algorithm_name: str | None = None,
+                   env_kwargs: dict | None = None, ref: tuple[float, float] | None = None):
     """Whole episodes until at least `steps` transitions; terminations and truncations kept apart.
-    Reference scores (D4RL random / expert) go into the metadata when the env is a known task."""
+    Reference scores (D4RL random / expert, or `ref`) go into the metadata when the env has them.
+    `env_kwargs` shape the recording env only (e.g. a maze's goals re-sampled when reached); the
+    dataset's evaluation env is the plain `env_id`. Dict observations are kept as dicts."""
     import gymnasium as gym  # the [sim] extra, imported by the commands that simulate, not with the CLI
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    env = gym.make(env_id, max_episode_steps=max_episode_steps)
+    register_envs()
+    env = gym.make(env_id, max_episode_steps=max_episode_steps, **(env_kwargs or {}))
+    eval_env = gym.make(env_id, max_episode_steps=max_episode_steps) if env_kwargs else env
     env.action_space.seed(seed)
     act = policy or (lambda _obs: env.action_space.sample())
     buffers, total = [], 0
@@ -57,31 +63,76 @@ def record_dataset(env_id: str, dataset_id: str, steps: int, policy: Callable[[n
             terms.append(bool(terminated))
             truncs.append(bool(truncated))
             done = terminated or truncated
-        buffers.append(EpisodeBuffer(id=len(buffers), observations=np.asarray(observations), actions=np.asarray(actions),
+        stacked = ({k: np.asarray([o[k] for o in observations]) for k in observations[0]}
+                   if isinstance(observations[0], dict) else np.asarray(observations))
+        buffers.append(EpisodeBuffer(id=len(buffers), observations=stacked, actions=np.asarray(actions),
                                      rewards=np.asarray(rewards), terminations=np.asarray(terms),
                                      truncations=np.asarray(truncs)))
         total += len(actions)
-    ref = reference_scores(env_id)
+    ref = ref or reference_scores(env_id)
     with _datasets_root(root):
         dataset = minari.create_dataset_from_buffers(
-            dataset_id, buffers, env=env, eval_env=env, algorithm_name=algorithm_name or ("random" if policy is None else "policy"),
+            dataset_id, buffers, env=env, eval_env=eval_env,
+            algorithm_name=algorithm_name or ("random" if policy is None else "policy"),
             ref_min_score=ref[0] if ref else None, ref_max_score=ref[1] if ref else None,
             description=description, author="dmgdp", author_email="dmgdp@localhost",
             code_permalink="https://localhost/dmgdp")
     env.close()
+    eval_env.close()
     return dataset
 
 
+def controller_reference_scores(env_id: str, episodes: int = 20, seed: int = 10_000) -> tuple[float, float]:
+    """A maze's (random, expert) mean returns per episode, the D4RL way: random actions, and the
+    waypoint controller without noise, in the plain evaluation env."""
+    import gymnasium as gym
+
+    register_envs()
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    expert = WaypointController(env, noise_std=0.0)
+    scores = []
+    for policy in (lambda _obs: env.action_space.sample(), expert):
+        total = 0.0
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            done = False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(policy(obs))
+                total += float(reward)
+                done = terminated or truncated
+        scores.append(total / episodes)
+    env.close()
+    return scores[0], scores[1]
+
+
+CONTROLLERS = ("model", "waypoint")  # model: --model, or random actions without one
+
+
 def collect(env_id: str, dataset_id: str, steps: int, model: str | None = None, seed: int = 0,
-            root: str | os.PathLike | None = None, max_episode_steps: int | None = None) -> dict:
-    """`dmgdp collect`: random actions, or an exported model through the torch-free runtime."""
+            root: str | os.PathLike | None = None, max_episode_steps: int | None = None,
+            controller: str = "model", noise_std: float = 0.5) -> dict:
+    """`dmgdp collect`: random actions, an exported model through the torch-free runtime, or (mazes)
+    the waypoint controller with action noise, its goals re-sampled when reached as in D4RL."""
     import gymnasium as gym  # the [sim] extra
     import minari
 
-    policy, name = None, "random actions"
-    if model is not None:
+    register_envs()
+    policy, name, env_kwargs, ref = None, "random actions", None, None
+    if controller not in CONTROLLERS:
+        raise ValueError(f"--controller must be one of {list(CONTROLLERS)}, got {controller!r}")
+    if controller == "waypoint":
+        if not env_id.startswith("PointMaze"):
+            raise ValueError(f"the waypoint controller drives a PointMaze point mass, not {env_id}")
+        env_kwargs = {"continuing_task": True, "reset_target": True}
+        env = gym.make(env_id, **env_kwargs)
+        policy = WaypointController(env, noise_std=noise_std, seed=seed)
+        name = f"waypoint controller, action noise {noise_std:g}"
+        ref = controller_reference_scores(env_id)
+    elif model is not None:
         env = gym.make(env_id)
-        obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+        act_dim = int(np.prod(env.action_space.shape))
+        obs_dim = None if is_goal_env(env_id) else int(np.prod(env.observation_space.shape))
         env.close()
         runtime = PolicyRuntime(model, obs_dim=obs_dim, act_dim=act_dim, seed=seed)
         policy, name = OnnxPolicy(runtime), f"{runtime.provenance['algo']} model {os.path.basename(model)}"
@@ -89,13 +140,14 @@ def collect(env_id: str, dataset_id: str, steps: int, model: str | None = None, 
         if dataset_id in minari.list_local_datasets():
             raise FileExistsError(f"dataset {dataset_id} already exists under {os.environ.get('MINARI_DATASETS_PATH')}")
     dataset = record_dataset(env_id, dataset_id, steps, policy, seed, root, max_episode_steps,
-                             description=f"{env_id}, {name}, recorded by dmgdp collect", algorithm_name=name)
+                             description=f"{env_id}, {name}, recorded by dmgdp collect", algorithm_name=name,
+                             env_kwargs=env_kwargs, ref=ref)
     returns = [float(np.sum(ep.rewards)) for ep in dataset.iterate_episodes()]
-    ref = reference_scores(env_id)
+    ref = ref or reference_scores(env_id)
     summary = {"dataset_id": dataset_id, "env_id": env_id, "policy": name, "episodes": len(returns),
                "transitions": int(dataset.total_steps), "return_mean": float(np.mean(returns)),
                "ref_scores": list(ref) if ref else None}
-    if ref:
+    if ref and not env_kwargs:  # a continuing maze stream's returns are not evaluation episodes' returns
         summary["normalized_score_mean"] = normalized_score(summary["return_mean"], ref)
     return summary
 

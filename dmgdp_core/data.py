@@ -20,6 +20,8 @@ import numpy as np
 
 from export.runtime import action_scale
 
+from .goals import flatten, observation_parts, space_sizes
+
 
 class DatasetError(ValueError):
     """A dataset that is missing, empty or malformed; the message says what was expected."""
@@ -54,6 +56,8 @@ class DatasetInfo:
     episodes: int
     transitions: int
     sha256: str  # of the dataset's data file, so a checkpoint names exactly what it learnt from
+    # goal-reaching data (dict observations): [[part, size], ...] in the flattened order (goals.py)
+    observation_parts: list | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -162,8 +166,17 @@ def load_dataset(id_or_path: str) -> tuple[Transitions, DatasetInfo]:
     low, high = _action_bounds(id_or_path, dataset)
     if dataset.total_episodes == 0:
         raise DatasetError(f"dataset {id_or_path!r} has no episodes: expected at least one")
+    spec = dataset.spec
+    env_id = spec.env_spec.id if spec.env_spec is not None else None
+    parts = None
+    if hasattr(spec.observation_space, "spaces"):  # a Dict space: a goal-reaching task's observation
+        try:
+            parts = observation_parts(env_id or "", space_sizes(spec.observation_space))
+        except ValueError as exc:
+            raise DatasetError(f"dataset {id_or_path!r}: {exc}") from None
     try:
-        episodes = [Episode(np.asarray(e.observations), np.asarray(e.actions), np.asarray(e.rewards),
+        episodes = [Episode(flatten(e.observations, parts) if parts else np.asarray(e.observations),
+                            np.asarray(e.actions), np.asarray(e.rewards),
                             np.asarray(e.terminations), np.asarray(e.truncations))
                     for e in dataset.iterate_episodes()]
     except (KeyError, OSError, ValueError) as exc:
@@ -172,8 +185,6 @@ def load_dataset(id_or_path: str) -> tuple[Transitions, DatasetInfo]:
         transitions = transitions_from_episodes(episodes, low, high)
     except DatasetError as exc:
         raise DatasetError(f"dataset {id_or_path!r}: {exc}") from None
-    spec = dataset.spec
-    env_id = spec.env_spec.id if spec.env_spec is not None else None
     meta = _metadata(dataset)
     info = DatasetInfo(
         dataset_id=spec.dataset_id, env_id=env_id,
@@ -183,6 +194,7 @@ def load_dataset(id_or_path: str) -> tuple[Transitions, DatasetInfo]:
         ref_min_score=meta.get("ref_min_score"), ref_max_score=meta.get("ref_max_score"),
         episodes=len(episodes), transitions=len(transitions),
         sha256=_file_sha256(Path(spec.data_path) / "main_data.hdf5"),
+        observation_parts=[list(part) for part in parts] if parts else None,
     )
     return transitions, info
 

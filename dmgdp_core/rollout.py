@@ -10,6 +10,7 @@ import numpy as np
 
 from export.runtime import PolicyRuntime
 
+from .goals import flatten, observation_parts, register_envs, space_sizes
 from .scores import normalized_score
 
 
@@ -19,6 +20,7 @@ class EvalResult:
     lengths: list[int]
     normalized: list[float] | None
     seconds: float = 0.0  # wall time of the rollouts
+    successes: list[bool] | None = None  # goal-reaching tasks: the goal reached within the episode
 
     def summary(self) -> dict:
         out = {"return_mean": float(np.mean(self.returns)), "return_std": float(np.std(self.returns)),
@@ -27,34 +29,42 @@ class EvalResult:
         if self.normalized is not None:
             out["normalized_score_mean"] = float(np.mean(self.normalized))
             out["normalized_score_std"] = float(np.std(self.normalized))
+        if self.successes is not None:
+            out["success_rate"] = float(np.mean(self.successes))
         return out
 
 
 def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
                  ref: tuple[float, float] | None = None, max_episode_steps: int | None = None) -> EvalResult:
-    """Roll out `episodes` episodes, seeds seed, seed + 1, ..., in a fresh Gymnasium env."""
+    """Roll out `episodes` episodes, seeds seed, seed + 1, ..., in a fresh Gymnasium env. A goal-reaching
+    env's dict observation reaches the policy flattened (goals.py); its success is counted."""
     import gymnasium as gym  # the [sim] extra: a runtime-only install imports this module without it
 
+    register_envs()
     env = gym.make(env_id, max_episode_steps=max_episode_steps)
-    returns, lengths = [], []
+    parts = (observation_parts(env_id, space_sizes(env.observation_space))
+             if hasattr(env.observation_space, "spaces") else None)
+    returns, lengths, successes = [], [], []
     start = time.perf_counter()
     try:
         for k in range(episodes):
             obs, _ = env.reset(seed=seed + k)
             if hasattr(policy, "reset"):  # a new episode: e.g. the runtime's OOD pair starts again
                 policy.reset()
-            total, steps, done = 0.0, 0, False
+            total, steps, done, success = 0.0, 0, False, False
             while not done:
-                obs, reward, terminated, truncated, _ = env.step(policy(obs))
+                obs, reward, terminated, truncated, info = env.step(policy(flatten(obs, parts) if parts else obs))
                 total += float(reward)
                 steps += 1
+                success = success or bool(info.get("success", False))
                 done = terminated or truncated
             returns.append(total)
             lengths.append(steps)
+            successes.append(success)
     finally:
         env.close()
     normalized = [normalized_score(r, ref) for r in returns] if ref else None
-    return EvalResult(returns, lengths, normalized, time.perf_counter() - start)
+    return EvalResult(returns, lengths, normalized, time.perf_counter() - start, successes if parts else None)
 
 
 class OnnxPolicy:
@@ -63,8 +73,8 @@ class OnnxPolicy:
     def __init__(self, runtime):
         self.runtime = runtime
 
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return self.runtime.act(obs).action.astype(np.float64)
+    def __call__(self, obs) -> np.ndarray:
+        return self.runtime.act(self.runtime.flatten(obs)).action.astype(np.float64)
 
     def reset(self) -> None:
         self.runtime.reset()

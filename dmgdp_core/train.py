@@ -164,9 +164,12 @@ class Trainer:
         row = {"eval/return_mean": summary["return_mean"], "eval/return_std": summary["return_std"]}
         if "normalized_score_mean" in summary:
             row["eval/normalized_score"] = summary["normalized_score_mean"]
+        if "success_rate" in summary:  # goal-reaching tasks
+            row["eval/success_rate"] = summary["success_rate"]
         self._log_row("eval.csv", step, row, writer)
         tqdm.write(f"step {step}: eval return {summary['return_mean']:.1f} +- {summary['return_std']:.1f}"
-                   + (f", normalised score {row['eval/normalized_score']:.1f}" if "eval/normalized_score" in row else ""))
+                   + (f", normalised score {row['eval/normalized_score']:.1f}" if "eval/normalized_score" in row else "")
+                   + (f", success {100 * row['eval/success_rate']:.0f} %" if "eval/success_rate" in row else ""))
         return summary
 
     def _log_row(self, name: str, step: int, row: dict[str, float], writer) -> None:

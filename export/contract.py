@@ -53,6 +53,9 @@ META_OBS_BOUNDS = "dmgdp.observation_bounds"
 # JSON [name, ..]: the joint each action dimension commands, in action order (optional: the simulator's
 # actuated joints, or the robot's as given at export). A node that names its joints must name these.
 META_ACTION_JOINT_NAMES = "dmgdp.action_joint_names"
+# JSON [[part, size], ..]: a goal-reaching model's observation is these parts of the environment's dict
+# observation, concatenated in this order (dmgdp_core/goals.py); absent for a flat observation.
+META_OBSERVATION_PARTS = "dmgdp.observation_parts"
 OBS_BOUNDS_MARGIN = 3.0
 
 REQUIRED_META = (META_CONTRACT_VERSION, META_OBS_DIM, META_ACT_DIM, META_ACTION_LOW, META_ACTION_HIGH,

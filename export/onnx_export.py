@@ -277,6 +277,8 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
     }
     if joints:
         meta[C.META_ACTION_JOINT_NAMES] = json.dumps(joints)
+    if info.get("observation_parts"):
+        meta[C.META_OBSERVATION_PARTS] = json.dumps(info["observation_parts"])
     if data is not None:
         meta[C.META_OBS_BOUNDS] = json.dumps(observation_bounds(data.observations))
     if quantiles:

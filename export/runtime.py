@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from dmgdp_core.goals import flatten
+
 from . import contract as C
 
 
@@ -135,6 +137,28 @@ class PolicyRuntime:
                                    or not all(isinstance(j, str) and j for j in joints)):
             raise ModelError(f"model {self.path}: action joint names {joints!r} are not {self.act_dim} names")
         self.action_joint_names = tuple(joints) if joints else None
+        self.observation_parts = self._parse_observation_parts()
+
+    def _parse_observation_parts(self) -> list[tuple[str, int]] | None:
+        text = self.metadata.get(C.META_OBSERVATION_PARTS)
+        if not text:
+            return None
+        try:
+            parts = [(str(name), int(size)) for name, size in json.loads(text)]
+        except (ValueError, TypeError) as exc:
+            raise ModelError(f"model {self.path}: unreadable observation parts {text!r}: {exc}") from None
+        if sum(size for _, size in parts) != self.obs_dim or any(size < 1 for _, size in parts):
+            raise ModelError(f"model {self.path}: observation parts {parts} do not add up to obs_dim = {self.obs_dim}")
+        return parts
+
+    def flatten(self, observation) -> np.ndarray:
+        """A goal-reaching environment's dict observation as this model's input (its parts in order);
+        anything else as it is."""
+        if isinstance(observation, dict):
+            if self.observation_parts is None:
+                raise ObservationError(f"model {self.path} takes a flat observation, got parts {sorted(observation)}")
+            return flatten(observation, self.observation_parts)
+        return observation
 
     def _check_graph_shapes(self) -> None:
         """The metadata must describe the graph: every fixed dimension the graph declares is compared."""

@@ -63,7 +63,8 @@ ROS_FIXTURES = {"ros", "node_env", "start", "no_torch"}
 SLOW_FIXTURES = {"trained", "small_run", "hopper_model", "cheetah_model"}
 RAY_MODULES = {"test_sweep"}
 SLOW_TESTS = {"test_the_shipped_policy_never_reaches_its_own_bounds_in_10_closed_loop_episodes",
-              "test_the_cli_refuses_a_model_with_another_sha256"}
+              "test_the_cli_refuses_a_model_with_another_sha256",
+              "test_a_waypoint_maze_dataset_trains_exports_and_evaluates_with_a_success_rate"}
 
 
 def pytest_collection_modifyitems(items):

@@ -12,7 +12,7 @@ from tests.helpers import ROOT
 
 LAYERS = [
     # torch-free: what a robot runs
-    "export.contract", "dmgdp_core.config", "dmgdp_core.scores", "export.runtime", "dmgdp_core.rollout",
+    "export.contract", "dmgdp_core.config", "dmgdp_core.scores", "dmgdp_core.goals", "export.runtime", "dmgdp_core.rollout",
     "dmgdp_ros.observations", "dmgdp_ros.safety", "dmgdp_ros.sources", "dmgdp_core.processes", "dmgdp_core.dds",
     "dmgdp_core.data", "dmgdp_core.transition_msg",
     # the nodes: the runtime and what nodes need
