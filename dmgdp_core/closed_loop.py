@@ -58,6 +58,8 @@ class ClosedLoopResult:
                 "normalized_score_std": float(np.std(scores)) if scores else None,
                 **{k: self.run.get(k) for k in ("rtt_p50_us", "rtt_p99_us", "rejected", "missed", "steps_per_s",
                                                 "mode", "env_id")},
+                **({"success_rate": float(np.mean([e["success"] for e in completed]))}
+                   if completed and "success" in completed[0] else {}),
                 "ok": not self.problems, "problems": self.problems}
 
 
@@ -92,6 +94,8 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                 "-p", f"observation_timeout_s:={max(2.0 * action_timeout_s, 1.0)}"]
     if robots > 1:
         node_cmd += ["-p", f"robots:=[{','.join(names)}]"]
+    goal_topic = ["-p", "goal_topic:=goal"] if runtime.observation_parts else []  # a goal-reaching model
+    node_cmd += goal_topic
     if expect_sha256:  # the node checks the file itself too: it is what a robot would run
         node_cmd += ["-p", f"model_sha256:={expect_sha256}"]
 
@@ -104,7 +108,7 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                    # a new episode for the node too
                    "-p", f"policy_reset_service:=/policy_node/{name + '/' if name else ''}reset",
                    # only one /clock: the bridges' sim times differ
-                   "-p", f"publish_clock:={'true' if i == 0 else 'false'}"]
+                   "-p", f"publish_clock:={'true' if i == 0 else 'false'}", *goal_topic]
         if name:
             command += ["-r", f"__ns:=/{name}", "-r", f"__node:=sim_bridge_{name}"]
         if rate_hz is not None:  # else the bridge steps at the environment's control rate

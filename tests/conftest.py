@@ -60,11 +60,10 @@ def hopper_model(datasets_root, tmp_path_factory) -> Path:
 #   ros   real DDS between processes (nodes, closed loop); ray   a local Ray cluster;
 #   slow  trains or rolls out for many seconds (CLI runs, shipped-model closed loops).
 ROS_FIXTURES = {"ros", "node_env", "start", "no_torch"}
-SLOW_FIXTURES = {"trained", "small_run", "hopper_model", "cheetah_model"}
+SLOW_FIXTURES = {"trained", "small_run", "hopper_model", "cheetah_model", "maze"}
 RAY_MODULES = {"test_sweep"}
 SLOW_TESTS = {"test_the_shipped_policy_never_reaches_its_own_bounds_in_10_closed_loop_episodes",
-              "test_the_cli_refuses_a_model_with_another_sha256",
-              "test_a_waypoint_maze_dataset_trains_exports_and_evaluates_with_a_success_rate"}
+              "test_the_cli_refuses_a_model_with_another_sha256"}
 
 
 def pytest_collection_modifyitems(items):

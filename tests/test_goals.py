@@ -48,27 +48,77 @@ def test_the_waypoint_controller_reaches_the_goal_through_the_maze_despite_its_n
     assert all(successes)
 
 
-def test_a_waypoint_maze_dataset_trains_exports_and_evaluates_with_a_success_rate(tmp_path):
+@pytest.fixture(scope="module")
+def maze(tmp_path_factory):
+    """A waypoint-controller PointMaze dataset, a short training run on it and its export (K = 2)."""
+    tmp_path = tmp_path_factory.mktemp("maze")
     root = tmp_path / "datasets"
     collected = json.loads(run_cli("collect", "--env", "PointMaze_UMaze-v3", "--controller", "waypoint",
                                    "--dataset-id", "test/pointmaze/umaze-v0", "--transitions", "1500",
                                    "--root", str(root)).stdout.strip().splitlines()[-1])
-    random_ref, expert_ref = collected["ref_scores"]
-    assert expert_ref > random_ref  # the controller's return, measured in the evaluation env
     run_cli("train", "--dataset", "test/pointmaze/umaze-v0", "--steps", "20", "--run-dir", str(tmp_path / "run"),
             "--eval-every", "20", "--eval-episodes", "1", *SMALL, "--set", "checkpoint_every=20", env_root=root)
-    header = (tmp_path / "run" / "eval.csv").read_text().splitlines()[0]
-    assert "eval/success_rate" in header
     model = tmp_path / "pm.onnx"
     run_cli("export", str(tmp_path / "run" / "checkpoint.pt"), "--out", str(model), "--candidates", "2",
             "--verify", env_root=root)
-    meta = {p.key: p.value for p in onnx.load(str(model)).metadata_props}
+    return {"collected": collected, "run": tmp_path / "run", "model": model}
+
+
+def test_a_waypoint_maze_dataset_trains_exports_and_evaluates_with_a_success_rate(maze):
+    random_ref, expert_ref = maze["collected"]["ref_scores"]
+    assert expert_ref > random_ref  # the controller's return, measured in the evaluation env
+    assert "eval/success_rate" in (maze["run"] / "eval.csv").read_text().splitlines()[0]
+    meta = {p.key: p.value for p in onnx.load(str(maze["model"])).metadata_props}
     assert json.loads(meta[C.META_OBSERVATION_PARTS]) == [["observation", 4], ["desired_goal", 2]]
-    runtime = PolicyRuntime(model, seed=0)
+    runtime = PolicyRuntime(maze["model"], seed=0)
     flat = runtime.flatten({"observation": np.zeros(4), "achieved_goal": np.zeros(2), "desired_goal": np.ones(2)})
     assert flat.shape == (6,) and runtime.act(flat).action.shape == (2,)
-    summary = json.loads(run_cli("eval", str(model), "--episodes", "2").stdout.strip().splitlines()[-1])
+    summary = json.loads(run_cli("eval", str(maze["model"]), "--episodes", "2").stdout.strip().splitlines()[-1])
     assert 0.0 <= summary["success_rate"] <= 1.0 and summary["lengths"] == [300, 300]
+
+
+def test_the_closed_loop_with_a_goal_topic_equals_eval_in_returns_and_success(maze, tmp_path):
+    proc = run_cli("closed-loop", "--model", str(maze["model"]), "--episodes", "3", "--seed", "4",
+                   "--log-dir", str(tmp_path), check=False, timeout=300)
+    over_topics = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert proc.returncode == 0 and over_topics["ok"], proc.stdout
+    in_process = json.loads(run_cli("eval", str(maze["model"]), "--episodes", "3", "--seed", "4").stdout
+                            .strip().splitlines()[-1])
+    np.testing.assert_allclose(over_topics["returns"], in_process["returns"], rtol=1e-12, atol=1e-12)
+    assert over_topics["success_rate"] == in_process["success_rate"]
+
+
+def test_the_node_acts_only_once_it_knows_the_goal_and_appends_it(maze, ros, node_env, tmp_path):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    from tests.ros_helpers import NodeProcess, Probe, call_trigger, params, spin_until
+
+    node = NodeProcess("policy_node", params(model_path=maze["model"], goal_topic="goal", seed=2, qos_depth=10,
+                                             observation_timeout_s=60.0), tmp_path / "node.log", env=node_env)
+    probe = Probe()
+    goal_pub = probe.node.create_publisher(Float64MultiArray, "goal", QoSProfile(depth=10,
+                                                                                 reliability=ReliabilityPolicy.RELIABLE))
+    try:
+        probe.connect(node)
+        assert spin_until(probe.node, lambda: goal_pub.get_subscription_count() > 0, 30.0)
+        reference = PolicyRuntime(maze["model"], seed=2)
+        state, goal = [0.5, -0.2, 0.1, 0.0], [1.0, 1.0]
+        probe.send(state)  # before any goal: kept, not acted on
+        probe.idle(0.5)
+        assert probe.actions == []
+        goal_pub.publish(Float64MultiArray(data=goal))
+        assert spin_until(probe.node, lambda: len(probe.actions) == 1, 10.0), node.log()
+        np.testing.assert_allclose(probe.actions[0], reference.act(np.array(state + goal)).action, atol=1e-7)
+        goal_pub.publish(Float64MultiArray(data=[1.0, 2.0, 3.0]))  # the wrong size: dropped, counted
+        assert probe.status_where(lambda v: v["dropped_goals"] == "1")["waiting_for_goal"] == "1"
+        assert call_trigger(probe, "reset").success  # a new episode forgets the goal
+        probe.send(state)
+        probe.idle(0.5)
+        assert len(probe.actions) == 1
+    finally:
+        probe.close()
+        assert node.stop() == 0, node.log()
 
 
 def test_observation_parts_that_do_not_fit_the_model_are_refused(tmp_path):

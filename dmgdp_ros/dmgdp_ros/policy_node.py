@@ -45,6 +45,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
 
 from dmgdp_core.dds import RELIABILITY, WARN_EVERY_S, keep_last_qos
+from dmgdp_core.goals import DESIRED_GOAL
 from export.runtime import OUT_OF_BOUNDS, ModelError, PolicyRuntime
 
 from .observations import OBSERVATION_TYPES, JointStateReader, from_multi_array
@@ -75,6 +76,9 @@ PARAMETERS = {
     "autostart": (True, ParameterType.PARAMETER_BOOL,
                   "configure and activate at start; false: wait for a lifecycle manager"),
     "observation_topic": ("observation", ParameterType.PARAMETER_STRING, "topic of the observations"),
+    "goal_topic": ("", ParameterType.PARAMETER_STRING,
+                   "goal-reaching models: the goal (std_msgs/Float64MultiArray, the model's desired_goal part), "
+                   "appended to each observation; no action before the episode's first goal. Empty: none"),
     "action_topic": ("action", ParameterType.PARAMETER_STRING,
                      "topic of the actions (std_msgs/Float64MultiArray), e.g. /<controller>/commands"),
     "observation_type": ("float64_multi_array", ParameterType.PARAMETER_STRING,
@@ -266,6 +270,7 @@ class PolicyNode(LifecycleNode):
         try:
             self.runtime = self._load_model(p["model_path"], p["model_sha256"])
             self.action_joints = list(p["action_joint_names"] or p["joint_names"])
+            self.goal_dim = self._goal_dim()
             self.limits = CommandLimits(self.runtime.action_low, self.runtime.action_high, p["action_min"],
                                         p["action_max"], p["max_action_rate"])
             if p["action_type"] == "joint_trajectory" and len(self.action_joints) != self.runtime.act_dim:
@@ -362,10 +367,20 @@ class PolicyNode(LifecycleNode):
         if self.p["observation_type"] == "float64_multi_array":
             return from_multi_array
         reader = JointStateReader(list(self.p["joint_names"]), list(self.p["joint_state_fields"]), self.action_joints)
-        if reader.size != self.runtime.obs_dim:
+        if reader.size != self.runtime.obs_dim - self.goal_dim:
             raise ValueError(f"{len(reader.joint_names)} joints x {len(reader.fields)} fields = {reader.size} "
-                             f"values, the model observes {self.runtime.obs_dim}")
+                             f"values, the model observes {self.runtime.obs_dim - self.goal_dim} besides its goal")
         return reader
+
+    def _goal_dim(self) -> int:
+        """goal_topic: the size of the model's desired_goal, its last observation part (goals.py)."""
+        if not self.p["goal_topic"]:
+            return 0
+        parts = self.runtime.observation_parts
+        if not parts or parts[-1][0] != DESIRED_GOAL:
+            raise ValueError(f"goal_topic needs a goal-reaching model (its observation ending in {DESIRED_GOAL}); "
+                             f"{self.runtime.path} has parts {parts}")
+        return parts[-1][1]
 
     def _create_entities(self) -> None:
         p = self.p

@@ -81,6 +81,10 @@ class Robot:
             subscriptions = [node.create_subscription(msg_type, self.topic(p["observation_topic"]),
                                                       self.on_observation, observation_qos,
                                                       event_callbacks=observation_events)]
+        if p["goal_topic"]:  # before the observations: a goal and an observation that are both ready go in order
+            subscriptions.insert(0, node.create_subscription(Float64MultiArray, self.topic(p["goal_topic"]),
+                                                             self.on_goal, observation_qos,
+                                                             event_callbacks=observation_events))
         self.entities = [self.action_pub, *subscriptions, *([self.info_pub] if self.info_pub else []),
                          node.create_service(SetBool, self.private("enable"), self.on_enable),
                          node.create_service(Trigger, self.private("reset"), self.on_reset)]
@@ -94,6 +98,7 @@ class Robot:
         self.last_ood: float | None = None
         self.outside_bounds = False
         self.period_s = None  # event mode: the observed input period
+        self.goal, self.waiting = None, None  # goal_topic: the episode's goal, an observation that awaits it
         self.stream.reset()
         if self.assembler is not None:
             self.assembler.reset()
@@ -127,11 +132,32 @@ class Robot:
                                        f"({self.counters[reason]} {reason} so far): {exc}",
                                        throttle_duration_sec=WARN_EVERY_S)
 
+    def on_goal(self, msg: Float64MultiArray) -> None:
+        """goal_topic: the goal the model's last observation part holds; an observation that came
+        before the first goal of an episode is served as soon as the goal is known."""
+        goal = np.asarray(msg.data, dtype=np.float64)
+        if goal.shape != (self.node.goal_dim,) or not np.isfinite(goal).all():
+            self.counters["dropped_goals"] += 1
+            self.node.get_logger().warning(f"{self.name or 'goal'}: goal dropped: need {self.node.goal_dim} finite "
+                                           f"values, got {goal.tolist()[:8]}", throttle_duration_sec=WARN_EVERY_S)
+            return
+        self.goal = goal
+        waiting, self.waiting = self.waiting, None
+        if waiting is not None:
+            self.serve(*waiting)
+
     def serve(self, read, msg) -> None:
         """read() -> the observation's values; checked, recorded, and acted on in event mode."""
         runtime = self.node.runtime
         try:
-            observation = runtime.validate_observation(read())
+            values = read()
+            if self.node.goal_dim:
+                if self.goal is None:  # no goal yet in this episode: nothing to act on until one comes
+                    self.counters["waiting_for_goal"] += 1
+                    self.waiting = (lambda v=values: v, msg)
+                    return
+                values = np.concatenate([np.asarray(values, dtype=np.float64), self.goal])
+            observation = runtime.validate_observation(values)
         except (MalformedObservation, ObservationError) as exc:
             self.drop(exc)
             return
@@ -310,7 +336,8 @@ class Robot:
                                                     "dropped_stale_source", "safe_actions", "nonfinite_actions",
                                                     "inference_errors", "timeouts", "reloads", "reloads_refused",
                                                     "resets", "incompatible_qos_observation",
-                                                    "incompatible_qos_action", "batches")},
+                                                    "incompatible_qos_action", "batches",
+                                                    "waiting_for_goal", "dropped_goals")},
                   "armed": str(node.active and self.armed).lower(),
                   "ood_score": "" if self.last_ood is None else f"{self.last_ood:.6g}",
                   "ood_threshold": "" if threshold is None else f"{threshold:.6g}"}

@@ -32,6 +32,7 @@ from std_srvs.srv import Trigger
 
 from dmgdp_core import transition_msg
 from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos, wait_for_peer
+from dmgdp_core.goals import DESIRED_GOAL, flatten, observation_parts, register_envs, space_sizes
 from dmgdp_core.scores import normalized_score, reference_scores
 
 MODES = ("lockstep", "realtime")
@@ -57,11 +58,21 @@ PARAMETERS = {
     "record_size": ([480, 360], "width and height of the recording"),
     "policy_reset_service": ("", "std_srvs/Trigger called before every episode, e.g. /policy_node/reset "
                                  "(the policy starts a new episode); empty: none"),
+    "goal_topic": ("", "goal-reaching envs: publish the desired goal (std_msgs/Float64MultiArray) here before each "
+                       "observation, which then lacks it; empty: the goal stays in the observation"),
     "transition_topic": ("", "publish every step (observation, action, reward, terminated, truncated, next "
                              "observation: dmgdp_core.transition_msg) here, for recording; waits for a "
                              "subscriber before the first episode. Empty: none"),
 }
 TRANSITION_DEPTH = 1000  # reliable, kept for a recorder that reads slower than the simulation for a while
+
+
+def _control_period(env) -> float:
+    """Seconds per env step: MuJoCo envs' dt, or a maze's inner robot's (PointMaze, AntMaze)."""
+    inner = env.unwrapped
+    for name in ("point_env", "ant_env"):
+        inner = getattr(inner, name, inner)
+    return float(inner.dt)
 
 
 class EpisodeFailed(Exception):
@@ -78,7 +89,10 @@ class BridgeNode(Node):
         self.p = p
         self.env = self._make_env(p["env_id"], p["max_episode_steps"], p["record_path"], list(p["record_size"]))
         self.act_dim = int(np.prod(self.env.action_space.shape))
-        self.dt = float(self.env.unwrapped.dt)
+        # a goal-reaching env's dict observation: flattened (goals.py), its desired goal apart with goal_topic
+        space = self.env.observation_space
+        self.parts = observation_parts(p["env_id"], space_sizes(space)) if hasattr(space, "spaces") else None
+        self.dt = _control_period(self.env)
         ref = list(p["ref_scores"])
         self.ref = tuple(ref) if len(ref) == 2 else reference_scores(p["env_id"])
 
@@ -87,6 +101,8 @@ class BridgeNode(Node):
         self.action_sub = self.create_subscription(Float64MultiArray, p["action_topic"], self._on_action, qos)
         self.summary_pub = self.create_publisher(String, p["summary_topic"], 10)
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
+        self.goal_pub = (self.create_publisher(Float64MultiArray, p["goal_topic"], qos)
+                         if p["goal_topic"] and self.parts else None)
         self.transition_pub = (self.create_publisher(Float64MultiArray, p["transition_topic"],
                                                      keep_last_qos("reliable", TRANSITION_DEPTH))
                                if p["transition_topic"] else None)
@@ -104,6 +120,7 @@ class BridgeNode(Node):
     def _make_env(env_id: str, max_episode_steps: int, record_path: str, size: list[int]):
         import gymnasium as gym  # the [sim] extra: loads MuJoCo, after the parameters were checked
 
+        register_envs()
         render = {"render_mode": "rgb_array", "width": size[0], "height": size[1]} if record_path else {}
         return gym.make(env_id, max_episode_steps=max_episode_steps or None, **render)
 
@@ -117,10 +134,17 @@ class BridgeNode(Node):
             return
         self._fresh, self._fresh_at = action, time.perf_counter()
 
-    def _publish_observation(self, obs: np.ndarray) -> float:
+    def _flat(self, obs) -> np.ndarray:
+        return flatten(obs, self.parts) if self.parts else np.asarray(obs, dtype=np.float64)
+
+    def _publish_observation(self, obs) -> float:
         self._fresh = None  # anything older (a late answer, a watchdog's safe action) is not this step's
+        values = self._flat(obs)
+        if self.goal_pub is not None:  # the goal first: the policy needs it to act on the observation
+            self.goal_pub.publish(Float64MultiArray(data=np.asarray(obs[DESIRED_GOAL], np.float64).ravel().tolist()))
+            values = flatten(obs, [part for part in self.parts if part[0] != DESIRED_GOAL])
         sent = time.perf_counter()
-        self.obs_pub.publish(Float64MultiArray(data=np.asarray(obs, dtype=np.float64).tolist()))
+        self.obs_pub.publish(Float64MultiArray(data=values.tolist()))
         return sent
 
     def _publish_clock(self) -> None:
@@ -178,7 +202,7 @@ class BridgeNode(Node):
         seed = self.p["seed"] + episode
         obs, _ = self.env.reset(seed=seed)
         total, steps, missed, rejected_before = 0.0, 0, 0, self.rejected
-        terminated = truncated = False
+        terminated = truncated = success = False
         failure = None
         try:
             self.reset_policy()
@@ -206,8 +230,10 @@ class BridgeNode(Node):
                     missed += 1
                 else:
                     action = fresh
-            next_obs, reward, terminated, truncated, _ = self.env.step(action)
-            self._publish_transition(episode, steps, obs, action, reward, terminated, truncated, next_obs)
+            next_obs, reward, terminated, truncated, info = self.env.step(action)
+            success = success or bool(info.get("success", False))
+            self._publish_transition(episode, steps, self._flat(obs), action, reward, terminated, truncated,
+                                     self._flat(next_obs))
             obs = next_obs
             total += float(reward)
             steps += 1
@@ -221,6 +247,7 @@ class BridgeNode(Node):
         return {"type": "episode", "episode": episode, "seed": seed, "return": total, "length": steps,
                 "normalized_score": score, "terminated": bool(terminated), "truncated": bool(truncated),
                 "failed": failure is not None, "reason": failure, "missed": missed,
+                **({"success": success} if self.parts else {}),
                 "rejected": self.rejected - rejected_before, "wall_s": time.perf_counter() - started}
 
     def _write_recording(self, frames: list[np.ndarray]) -> None:
