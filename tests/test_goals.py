@@ -21,8 +21,8 @@ from tests.helpers import SMALL, run_cli  # noqa: E402
 def test_dict_observations_flatten_in_the_documented_order():
     sizes = {"observation": 4, "achieved_goal": 2, "desired_goal": 2}
     assert observation_parts("PointMaze_UMaze-v3", sizes) == [("observation", 4), ("desired_goal", 2)]
-    assert observation_parts("AntMaze_UMaze-v5", {**sizes, "observation": 27}) == [
-        ("observation", 27), ("achieved_goal", 2), ("desired_goal", 2)]  # the ant's x, y lives in achieved_goal
+    assert observation_parts("AntMaze_UMaze-v5", {**sizes, "observation": 105}) == [
+        ("observation", 105), ("achieved_goal", 2), ("desired_goal", 2)]  # the ant's x, y lives in achieved_goal
     obs = {"observation": np.arange(4.0), "achieved_goal": np.array([9.0, 9.0]), "desired_goal": np.array([5.0, 6.0])}
     np.testing.assert_array_equal(flatten(obs, observation_parts("PointMaze_UMaze-v3", sizes)),
                                   [0, 1, 2, 3, 5, 6])
@@ -133,3 +133,23 @@ def test_observation_parts_that_do_not_fit_the_model_are_refused(tmp_path):
     onnx.save(model, tmp_path / "parts.onnx")
     with pytest.raises(ModelError, match="do not add up to obs_dim = 7"):
         PolicyRuntime(tmp_path / "parts.onnx")
+
+
+def test_an_antmaze_model_trains_exports_and_runs_through_the_node_and_the_bridge(tmp_path):
+    root = tmp_path / "datasets"
+    run_cli("collect", "--env", "AntMaze_UMaze-v5", "--dataset-id", "test/antmaze/umaze-random-v0",
+            "--transitions", "400", "--max-episode-steps", "40", "--root", str(root))
+    run_cli("train", "--dataset", "test/antmaze/umaze-random-v0", "--steps", "10", "--run-dir", str(tmp_path / "run"),
+            "--eval-every", "0", *SMALL, "--set", "checkpoint_every=10", env_root=root)
+    model = tmp_path / "ant.onnx"
+    run_cli("export", str(tmp_path / "run" / "checkpoint.pt"), "--out", str(model), "--candidates", "2", env_root=root)
+    parts = PolicyRuntime(model).observation_parts
+    assert [name for name, _ in parts] == ["observation", "achieved_goal", "desired_goal"] and parts[1][1] == 2
+    proc = run_cli("closed-loop", "--model", str(model), "--episodes", "1", "--seed", "2",
+                   "--log-dir", str(tmp_path / "cl"), check=False, timeout=300)
+    over_topics = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert proc.returncode == 0 and over_topics["ok"], proc.stdout
+    in_process = json.loads(run_cli("eval", str(model), "--episodes", "1", "--seed", "2").stdout
+                            .strip().splitlines()[-1])
+    assert over_topics["returns"] == in_process["returns"] and over_topics["lengths"] == in_process["lengths"] == [40]
+    assert over_topics["success_rate"] == in_process["success_rate"]
