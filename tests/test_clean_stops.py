@@ -21,8 +21,6 @@ from tests.ros_helpers import NodeProcess, params, ros_environment, spin_until  
 NODES_PER_ROUND, ROUNDS, RATE_HZ = 4, 5, 200.0
 
 
-@pytest.mark.xfail(strict=False, reason="known: about 1 run in 3, one of the 20 stops hangs in DDS teardown until "
-                   "SIGKILL (exit -9), with rclpy's signal handler and with the node's own; root cause open")
 def test_twenty_stops_under_a_200_hz_stream_exit_0_without_traceback(ros, node_env, node_models, tmp_path):
     probe = rclpy.create_node("stop_probe")
     pubs = [probe.create_publisher(Float64MultiArray, f"obs{i}", 1) for i in range(NODES_PER_ROUND)]

@@ -9,6 +9,7 @@
     batch_window_s: 0.002           # fleet, event mode: how long an observation waits to share a batch
     autostart: true                 # false: wait for a lifecycle manager to configure and activate
     observation_topic: observation
+    goal_topic: ""                  # goal-reaching models: the goal (Float64MultiArray), appended last
     action_topic: action            # e.g. /forward_effort_controller/commands for ros2_control
     observation_type: float64_multi_array   # or joint_state
     joint_names: []                 # joint_state only: the order the model expects

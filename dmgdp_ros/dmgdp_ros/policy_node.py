@@ -26,6 +26,7 @@ import faulthandler
 import os
 import re
 import signal
+import sys
 import threading
 import time
 from collections import Counter
@@ -646,10 +647,22 @@ SHUTDOWN_GRACE_S = 5.0  # after a stop, the process exits within this even if DD
 
 
 def main(args=None) -> int:
+    """Run the node; the process then ends here, with its exit code, without interpreter finalization:
+    finalization runs the destructors of what rclpy leaves behind (DDS threads), and that is where a
+    stop was seen to hang with no guard left (a node that had logged its FATAL never exited). Every
+    entity was torn down explicitly by then."""
+    code = _run(args)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _run(args) -> int:
     # The node handles SIGINT and SIGTERM itself: rclpy's own handler shuts the context down from
     # another thread, which races a callback that is publishing (an RCLError, or under load a stop
     # that never completes). Here a signal only asks the loop below to end; the node is then
-    # destroyed and the context shut down on this thread, between callbacks.
+    # destroyed and the context shut down on this thread, between callbacks. The stop handlers stay
+    # to the end: a second signal during teardown must not kill the process.
     stop = threading.Event()
     for sig in STOP_SIGNALS:
         signal.signal(sig, lambda *_: stop.set())
@@ -658,43 +671,47 @@ def main(args=None) -> int:
     except Exception as exc:  # rcl's parser refuses the --ros-args (a list of mixed types, ...)
         rclpy.logging.get_logger("policy_node").fatal(f"cannot start: bad --ros-args: {str(exc).splitlines()[0]}")
         return 1
-    node = None
+    node, code = None, 0
     try:
-        if stop.is_set():
-            return 0
-        try:
-            node = PolicyNode()
-        except (ModelError, ValueError) as exc:
-            rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {exc}")
-            return 1
-        if node.p["autostart"]:
-            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                node.destroy_node()  # on_configure logged why, as FATAL: nothing more to say
-                node = None
-                return 1
-            node.trigger_activate()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while not stop.is_set():
-            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
-        node.stop_serving("stopped by a signal")
-        node.destroy_entities()  # the watchdog thread ends before the node and the context go
-        executor.shutdown(timeout_sec=SHUTDOWN_GRACE_S / 2)
+        if not stop.is_set():
+            node, code = _serve_until(stop)
     finally:
-        # DDS teardown has been seen to hang (README, "Known issue"): a stop must still end the process.
-        # The timer exits 0 after the grace period; should the hang hold the GIL, so that no Python
-        # thread runs, faulthandler's native watchdog writes every thread's stack to stderr and exits 1.
-        guard = threading.Timer(SHUTDOWN_GRACE_S, os._exit, args=(0,))
+        # DDS teardown may hang (README, "What it guarantees"): a stop must still end the process.
+        # The timer exits with the code after the grace period; should the hang hold the GIL, so that no
+        # Python thread runs, faulthandler's native watchdog writes every thread's stack and exits 1.
+        guard = threading.Timer(SHUTDOWN_GRACE_S, os._exit, args=(code,))
         guard.daemon = True
         guard.start()
         faulthandler.dump_traceback_later(2 * SHUTDOWN_GRACE_S, exit=True)
         if node is not None:
-            node.get_logger().info("stopping")
+            if code == 0:  # a stop (a node that could not configure said why already)
+                node.get_logger().info("stopping")
             node.destroy_node()
         rclpy.try_shutdown()
         faulthandler.cancel_dump_traceback_later()
         guard.cancel()
-    return 0  # the stop handlers stay: a second signal during teardown must not kill the process
+    return code
+
+
+def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
+    """(the node left to destroy, the exit code): 1 when it cannot start, 0 after a stop."""
+    try:
+        node = PolicyNode()
+    except (ModelError, ValueError) as exc:
+        rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {exc}")
+        return None, 1
+    if node.p["autostart"]:
+        if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            return node, 1  # on_configure logged why, as FATAL: nothing more to say
+        node.trigger_activate()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    while not stop.is_set():
+        executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+    node.stop_serving("stopped by a signal")
+    node.destroy_entities()  # the watchdog thread ends before the node and the context go
+    executor.shutdown(timeout_sec=SHUTDOWN_GRACE_S / 2)
+    return node, 0
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 import numpy as np
@@ -309,6 +310,15 @@ class BridgeNode(Node):
 
 
 def main(args=None) -> int:
+    """Run the bridge, then end the process here with its code: interpreter finalization would run the
+    destructors of what rclpy leaves behind (DDS threads), where the policy node was seen to hang."""
+    code = _run(args)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _run(args) -> int:
     rclpy.init(args=args)
     node = None
     try:
