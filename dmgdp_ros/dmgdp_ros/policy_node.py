@@ -418,7 +418,7 @@ class PolicyNode(LifecycleNode):
             destroy = {"Publisher": self.destroy_publisher, "Subscription": self.destroy_subscription,
                        "Timer": self.destroy_timer, "Service": self.destroy_service}[type(entity).__name__]
             destroy(entity)
-        self._entities = []
+        self._entities, self._pending = [], []
         for robot in self.robots:
             robot.entities = []
 
