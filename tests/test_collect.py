@@ -1,9 +1,10 @@
 """`dmgdp collect`: a Minari dataset recorded from an exported model or random actions, loadable for training."""
 
 import json
+import os
 
 from dmgdp_core.data import load_dataset
-from tests.helpers import run_cli
+from tests.helpers import ROOT, run_cli
 
 
 def test_collect_records_a_dataset_the_trainer_can_load(hopper_model, tmp_path, monkeypatch):
@@ -36,9 +37,10 @@ def test_collect_refuses_a_model_made_for_another_environment(hopper_model, tmp_
 
 def test_combine_datasets_makes_one_mixture_the_trainer_can_load(tmp_path, monkeypatch):
     root = tmp_path / "minari"
-    for name, seed in (("a", 1), ("b", 2)):
+    for name, seed in (("a", 1), ("b", 2)):  # the first --root relative to the command's folder (ROOT)
+        where = os.path.relpath(root, ROOT) if name == "a" else str(root)
         run_cli("collect", "--env", "Hopper-v5", "--dataset-id", f"mine/hopper/{name}-v0", "--steps", "40",
-                "--max-episode-steps", "20", "--seed", str(seed), "--root", str(root))
+                "--max-episode-steps", "20", "--seed", str(seed), "--root", where)
     out = run_cli("combine-datasets", "--dataset-id", "mine/hopper/mix-v0", "mine/hopper/a-v0", "mine/hopper/b-v0",
                   "--root", str(root))
     summary = json.loads(out.stdout.strip().splitlines()[-1])
