@@ -25,6 +25,7 @@ from std_msgs.msg import Float64MultiArray
 
 from export.runtime import PolicyRuntime
 
+from .dds import peer_connected, spin_until
 from .processes import loopback_ros_env, stop_process
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -50,12 +51,8 @@ class _Fleet:
             self.sent_at[i] = None
 
     def wait_for_peers(self, timeout: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout
-        while not all(p.get_subscription_count() > 0 and s.get_publisher_count() > 0
-                      for p, s in zip(self.pubs, self.subs)):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the serving nodes did not appear on DDS")
-            rclpy.spin_once(self.node, timeout_sec=0.05)
+        if not spin_until(self.node, lambda: all(peer_connected(p, s) for p, s in zip(self.pubs, self.subs)), timeout):
+            raise RuntimeError("the serving nodes did not appear on DDS")
         self.run(20.0, 0.5)  # warm-up: the first inferences and DDS paths
 
     def run(self, rate_hz: float, seconds: float) -> dict:

@@ -201,16 +201,21 @@ def _combine_datasets(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_dataset_summary(verb: str, summary: dict, source: str) -> int:
+    """A new dataset's one line (collect, bag2minari), then its summary as JSON."""
+    score = summary.get("normalized_score_mean")
+    print(f"{verb} {summary['dataset_id']}: {summary['transitions']} transitions in {summary['episodes']} episodes "
+          f"of {source}, return {summary['return_mean']:.1f}"
+          + (f", normalised score {score:.1f}" if score is not None else ""))
+    print(json.dumps(summary))
+    return 0
+
+
 def _bag2minari(args: argparse.Namespace) -> int:
     from .bag import bag_to_minari
 
     summary = bag_to_minari(args.bag, args.dataset_id, args.env, args.topic, args.root)
-    score = summary.get("normalized_score_mean")
-    print(f"wrote {summary['dataset_id']}: {summary['transitions']} transitions in {summary['episodes']} episodes "
-          f"of {summary['env_id']}, return {summary['return_mean']:.1f}"
-          + (f", normalised score {score:.1f}" if score is not None else ""))
-    print(json.dumps(summary))
-    return 0
+    return _print_dataset_summary("wrote", summary, summary["env_id"])
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -218,12 +223,7 @@ def _collect(args: argparse.Namespace) -> int:
 
     summary = collect(args.env, args.dataset_id, args.transitions, args.model, args.seed, args.root,
                       args.max_episode_steps, args.controller, args.noise)
-    score = summary.get("normalized_score_mean")
-    print(f"recorded {summary['dataset_id']}: {summary['transitions']} transitions in {summary['episodes']} episodes "
-          f"of {summary['policy']}, return {summary['return_mean']:.1f}"
-          + (f", normalised score {score:.1f}" if score is not None else ""))
-    print(json.dumps(summary))
-    return 0
+    return _print_dataset_summary("recorded", summary, summary["policy"])
 
 
 def _sweep(args: argparse.Namespace) -> int:

@@ -126,8 +126,9 @@ def collect(env_id: str, dataset_id: str, steps: int, model: str | None = None, 
         if not env_id.startswith("PointMaze"):
             raise ValueError(f"the waypoint controller drives a PointMaze point mass, not {env_id}")
         env_kwargs = {"continuing_task": True, "reset_target": True}
-        env = gym.make(env_id, **env_kwargs)
+        env = gym.make(env_id, **env_kwargs)  # only for its maze: record_dataset makes the env it records in
         policy = WaypointController(env, noise_std=noise_std, seed=seed)
+        env.close()
         name = f"waypoint controller, action noise {noise_std:g}"
         ref = controller_reference_scores(env_id)
     elif model is not None:

@@ -30,8 +30,13 @@ def peer_connected(publisher, subscription) -> bool:
 
 def wait_for_peer(node, publisher, subscription, timeout_s: float) -> bool:
     """Spin `node` until `peer_connected` (True) or `timeout_s` passes (False)."""
+    return spin_until(node, lambda: peer_connected(publisher, subscription), timeout_s)
+
+
+def spin_until(node, condition, timeout_s: float) -> bool:
+    """Spin `node` until `condition()` holds (True) or `timeout_s` passes (False): discovery waits."""
     deadline = time.monotonic() + timeout_s
-    while not peer_connected(publisher, subscription):
+    while not condition():
         if time.monotonic() > deadline:
             return False
         rclpy.spin_once(node, timeout_sec=0.05)

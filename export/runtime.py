@@ -84,8 +84,7 @@ class PolicyRuntime:
         self._check_graph_shapes()
         self._check_expected(obs_dim, act_dim, action_low, action_high)
         self._trial_inference()
-        self.rng = np.random.default_rng(seed)
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self.stream = PolicyStream(seed)  # the single robot's: `act` without prev_* uses and advances it
 
     # ------------------------------------------------------------------ metadata
     def _check_contract(self) -> None:
@@ -269,23 +268,24 @@ class PolicyRuntime:
 
     def reset(self) -> None:
         """Forget the previous observation and action (a new episode, or a stream that went stale)."""
-        self._prev = None
+        self.stream.reset()
 
     def act(self, observation, prev_observation=None, prev_action=None) -> PolicyOutput:
         """One action per observation. Without prev_*, the previous call's observation and action are used
         (the stream of a single robot); on the first call, the observation itself and the mid-range action."""
         raw = self._as_batch("observation", observation, self.obs_dim)
         obs = self._bounded(raw)
-        if prev_observation is None and self._prev is not None and self._prev[0].shape == obs.shape:
-            prev_obs, prev_act = self._prev
+        prev = self.stream.prev
+        if prev_observation is None and prev is not None and prev[0].shape == obs.shape:
+            prev_obs, prev_act = prev
         else:
             prev_obs = obs if prev_observation is None else self._as_batch("prev_observation", prev_observation,
                                                                            self.obs_dim)
             prev_act = (self._mid_action(len(obs)) if prev_action is None
                         else self._as_batch("prev_action", prev_action, self.act_dim))
-        action, q, ood = self._run(raw, obs, prev_obs, prev_act, self._noise(self.rng, len(obs)))
+        action, q, ood = self._run(raw, obs, prev_obs, prev_act, self._noise(self.stream.rng, len(obs)))
         # A non-finite output is never kept as the previous action (it would poison the next OOD pair).
-        self._prev = (obs, action) if np.isfinite(action).all() else None
+        self.stream.prev = (obs, action) if np.isfinite(action).all() else None
         if np.ndim(observation) == 1:
             return PolicyOutput(action[0], float(q[0]), float(ood[0]))
         return PolicyOutput(action, q, ood)

@@ -104,10 +104,10 @@ def test_extreme_observations_are_refused_clipped_or_scored_zero(models, scale):
 
 def test_a_non_finite_output_is_never_kept_as_the_previous_action(models):
     runtime = PolicyRuntime(models["nan"], seed=0)
-    assert np.isfinite(runtime.act(np.zeros(OBS_DIM)).action).all() and runtime._prev is not None
+    assert np.isfinite(runtime.act(np.zeros(OBS_DIM)).action).all() and runtime.stream.prev is not None
     out = runtime.act(np.full(OBS_DIM, -1.0))
     assert np.isnan(out.action).all()
-    assert runtime._prev is None  # the next OOD pair starts afresh instead of reading NaN
+    assert runtime.stream.prev is None  # the next OOD pair starts afresh instead of reading NaN
     follow = runtime.act(np.zeros(OBS_DIM))
     assert np.isfinite(follow.action).all() and np.isfinite(follow.ood_score)
 

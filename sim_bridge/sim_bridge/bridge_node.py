@@ -32,7 +32,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 
 from dmgdp_core import transition_msg
-from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos, wait_for_peer
+from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos, spin_until, wait_for_peer
 from dmgdp_core.goals import DESIRED_GOAL, flatten, observation_parts, register_envs, space_sizes
 from dmgdp_core.scores import normalized_score, reference_scores
 
@@ -104,6 +104,7 @@ class BridgeNode(Node):
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if p["publish_clock"] else None
         self.goal_pub = (self.create_publisher(Float64MultiArray, p["goal_topic"], qos)
                          if p["goal_topic"] and self.parts else None)
+        self.parts_without_goal = [part for part in self.parts or [] if part[0] != DESIRED_GOAL]
         self.transition_pub = (self.create_publisher(Float64MultiArray, p["transition_topic"],
                                                      keep_last_qos("reliable", TRANSITION_DEPTH))
                                if p["transition_topic"] else None)
@@ -140,10 +141,11 @@ class BridgeNode(Node):
 
     def _publish_observation(self, obs) -> float:
         self._fresh = None  # anything older (a late answer, a watchdog's safe action) is not this step's
-        values = self._flat(obs)
         if self.goal_pub is not None:  # the goal first: the policy needs it to act on the observation
             self.goal_pub.publish(Float64MultiArray(data=np.asarray(obs[DESIRED_GOAL], np.float64).ravel().tolist()))
-            values = flatten(obs, [part for part in self.parts if part[0] != DESIRED_GOAL])
+            values = flatten(obs, self.parts_without_goal)
+        else:
+            values = self._flat(obs)
         sent = time.perf_counter()
         self.obs_pub.publish(Float64MultiArray(data=values.tolist()))
         return sent
@@ -169,18 +171,17 @@ class BridgeNode(Node):
         if not wait_for_peer(self, self.obs_pub, self.action_sub, self.p["discovery_timeout_s"]):
             raise EpisodeFailed(f"no policy on {self.p['observation_topic']} -> {self.p['action_topic']} "
                                 f"after {self.p['discovery_timeout_s']} s")
-        if self.transition_pub is not None:  # a recording must not miss the first steps
-            deadline = time.perf_counter() + self.p["discovery_timeout_s"]
-            while self.transition_pub.get_subscription_count() == 0:
-                if time.perf_counter() > deadline:
-                    raise EpisodeFailed(f"no subscriber on {self.p['transition_topic']} after "
-                                        f"{self.p['discovery_timeout_s']} s")
-                rclpy.spin_once(self, timeout_sec=0.05)
+        if self.transition_pub is not None and not spin_until(  # a recording must not miss the first steps
+                self, lambda: self.transition_pub.get_subscription_count() > 0, self.p["discovery_timeout_s"]):
+            raise EpisodeFailed(f"no subscriber on {self.p['transition_topic']} after "
+                                f"{self.p['discovery_timeout_s']} s")
 
     def _publish_transition(self, episode: int, step: int, obs, action, reward, terminated, truncated, next_obs):
+        """For a recording (transition_topic): the step with its observations flattened."""
         if self.transition_pub is not None:
             self.transition_pub.publish(transition_msg.encode(Float64MultiArray, MultiArrayDimension, transition_msg.Transition(
-                episode, step, float(reward), bool(terminated), bool(truncated), obs, action, next_obs)))
+                episode, step, float(reward), bool(terminated), bool(truncated), self._flat(obs), action,
+                self._flat(next_obs))))
 
     # ------------------------------------------------------------------ episodes
     def reset_policy(self) -> None:
@@ -233,8 +234,7 @@ class BridgeNode(Node):
                     action = fresh
             next_obs, reward, terminated, truncated, info = self.env.step(action)
             success = success or bool(info.get("success", False))
-            self._publish_transition(episode, steps, self._flat(obs), action, reward, terminated, truncated,
-                                     self._flat(next_obs))
+            self._publish_transition(episode, steps, obs, action, reward, terminated, truncated, next_obs)
             obs = next_obs
             total += float(reward)
             steps += 1
