@@ -119,6 +119,16 @@ def trial_name(point: dict[str, Any]) -> str:
     return "__".join(parts)
 
 
+def located(point: dict[str, Any]) -> dict[str, Any]:
+    """The point with `dataset_path`, the absolute form of a dataset folder named relative to where the
+    sweep was started (runs/datasets/...): Ray runs each trial in its own working directory. The
+    trial keeps the config's name."""
+    dataset = Path(point["dataset"])
+    if dataset.is_absolute() or not dataset.exists():
+        return point
+    return {**point, "dataset_path": str(dataset.resolve())}
+
+
 def train_trial(point: dict[str, Any], sweep_dir: str, steps: int, fixed: dict[str, Any],
                 report=None) -> dict:
     """One grid point, resumable: the body of a Ray trial (also callable without Ray)."""
@@ -126,7 +136,7 @@ def train_trial(point: dict[str, Any], sweep_dir: str, steps: int, fixed: dict[s
 
     out = Path(sweep_dir) / "runs" / trial_name(point)
     overrides = {**fixed, **point.get("variant", {}), **point["hparams"], "seed": point["seed"], "steps": steps}
-    config = TrainConfig.for_task(point["dataset"], point["algo"], **overrides)
+    config = TrainConfig.for_task(point.get("dataset_path", point["dataset"]), point["algo"], **overrides)
     on_eval = None
     if report is not None:
         on_eval = lambda step, summary: report({"step": step, **_scores(summary)})  # noqa: E731
@@ -260,7 +270,7 @@ def _run_tuner(config: SweepConfig, sweep_dir: str | os.PathLike, address: str |
             tuner = tune.Tuner.restore(os.path.join(storage, config.name), trainable, resume_errored=True,
                                        restart_errored=False)
         else:
-            points = config.trials()
+            points = [located(p) for p in config.trials()]
             space = {"point": tune.grid_search(points), "sweep_dir": str(sweep_dir), "steps": config.steps,
                      "fixed": config.set}
             tuner = tune.Tuner(

@@ -18,7 +18,9 @@ TINY = {"name": "tiny", "datasets": ["test/hopper/random-v0"], "algos": ["dmgdp"
 
 
 def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
-    assert len(SweepConfig.load("table1-cpu-small").trials()) == 8
+    assert len(SweepConfig.load("table1-cpu-small").trials()) == 12  # 2 locomotion + PointMaze umaze
+    maze = SweepConfig.load("pointmaze-cpu-small")
+    assert {p["algo"] for p in maze.trials()} == {"dmgdp", "dql", "bc"} and maze.set["eval_episodes"] == 20
     assert len(SweepConfig.load("ablations-cpu-small").trials()) == 9
     assert len(SweepConfig.load("table1-paper").trials()) == 15 * 2 * 5
     assert len(SweepConfig.load("precision-cpu-small").trials()) == 8
@@ -137,3 +139,15 @@ def test_sequential_workers_pass_by_a_trial_another_worker_has_claimed(datasets_
         assert json.loads((out / "runs" / "test-hopper-random-v0__bc__seed0" / "result.json").read_text())["done"]
     run_cli("sweep", str(config), "--sweep-dir", str(out), "--sequential", env_root=datasets_root)
     assert json.loads((out / "runs" / claimed / "result.json").read_text())["done"]
+
+
+def test_a_dataset_folder_named_relative_to_the_sweep_is_located_for_ray_trials(tmp_path, monkeypatch):
+    from dmgdp_core.sweep import located
+
+    (tmp_path / "runs/datasets/maze/umaze-v0").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)
+    point = {"dataset": "runs/datasets/maze/umaze-v0", "algo": "bc", "seed": 1, "hparams": {}}
+    moved = located(point)
+    assert moved["dataset_path"] == str(tmp_path / "runs/datasets/maze/umaze-v0")
+    assert trial_name(moved) == trial_name(point) == "runs-datasets-maze-umaze-v0__bc__seed1"
+    assert located({**point, "dataset": "d4rlgen/hopper/medium-v0"}) == {**point, "dataset": "d4rlgen/hopper/medium-v0"}
