@@ -103,6 +103,21 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _quantize(args: argparse.Namespace) -> int:
+    from export.quantize import quantize_model
+
+    r = quantize_model(args.model, args.out, episodes=args.episodes, seed=args.seed, tolerance=args.tolerance,
+                       critic=args.critic)
+    print(f"int8 against fp32 on the same inputs: max |action diff| {r['max_abs_action_diff']:.3g}, "
+          f"mean {r['mean_abs_action_diff']:.3g} (action units)")
+    if "passed" in r:
+        print(f"closed loop, {r['episodes']} episodes from seed {r['seed']}: {r['measure']} {r['score']:.2f} "
+              f"(fp32 {r['fp32_score']:.2f}), within {r['tolerance']}")
+    print(f"wrote {r['out']}: {r['nodes']} nodes, sha256 {r['sha256']}")
+    print(json.dumps(r))
+    return 0
+
+
 def _stamp_bounds(args: argparse.Namespace) -> int:
     from export.onnx_export import stamp_observation_bounds
 
@@ -136,11 +151,23 @@ def _bench_train_step(args: argparse.Namespace) -> int:
 
 
 def _bench_inference(args: argparse.Namespace) -> int:
-    from .bench_inference import bench_inference
+    from .bench_inference import bench_inference, profile_ops
 
-    r = bench_inference(args.model, args.checkpoint, args.iters)
-    print(f"K = {r['candidates']}, batch 1, one thread")
-    print(f"onnxruntime: p50 {r['onnx_p50_us']:.1f} us, p99 {r['onnx_p99_us']:.1f} us per action")
+    if args.profile:
+        r = profile_ops(args.model[0])
+        print(f"{r['model']}: {r['calls']} calls with onnxruntime's profiler on (it slows them): call p50 "
+              f"{r['run_p50_us']:.0f} us, in kernels {r['kernel_us']:.0f} us")
+        print(f"{'operator':<18} {'nodes':>6} {'us/call':>9} {'share':>6}")
+        for name, op in r["ops"].items():
+            print(f"{name:<18} {op['nodes']:>6.0f} {op['us']:>9.1f} {op['us'] / r['kernel_us']:>6.1%}")
+        print(json.dumps(r))
+        return 0
+    first, *others = args.model
+    r = bench_inference(first, args.checkpoint, args.iters, others=others)
+    print("batch 1, one thread" + (", the models in alternating rounds" if others else ""))
+    for m in r["models"]:
+        print(f"{m['model']} (K = {m['candidates']}, {m['precision']}): onnxruntime p50 {m['onnx_p50_us']:.1f} us, "
+              f"p99 {m['onnx_p99_us']:.1f} us per action" + (f", {m['speedup_vs_first']:.2f}x the first" if others else ""))
     if "torch_p50_us" in r:
         print(f"torch eager: p50 {r['torch_p50_us']:.1f} us, p99 {r['torch_p99_us']:.1f} us per action")
         print(f"speedup {r['speedup']:.1f}x")
@@ -311,6 +338,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "actuated joints); a node that names its joints must name these")
     p.set_defaults(func=_export)
 
+    p = sub.add_parser("quantize", help="an exported fp32 model -> static int8 (calibrated on its training data), "
+                       "written only if its closed-loop score is within --tolerance of the fp32 model's")
+    p.add_argument("model", help="the fp32 .onnx model (its dataset must match the sha256 in its metadata)")
+    p.add_argument("--out", required=True, help="the int8 .onnx file to write (atomically)")
+    p.add_argument("--episodes", type=int, default=10, help="closed-loop episodes of each model (0: no check)")
+    p.add_argument("--seed", type=int, default=100, help="episode k resets with seed + k, for both models")
+    p.add_argument("--tolerance", type=float, default=1.0, help="largest normalised-score gap that passes")
+    p.add_argument("--critic", action="store_true", help="quantize the critics too (faster; their error moves the "
+                   "choice among the K candidates)")
+    p.set_defaults(func=_quantize)
+
     p = sub.add_parser("stamp-bounds", help="write the training data's observation bounds into a model exported "
                        "before they existed (its dataset must match the sha256 in its metadata)")
     p.add_argument("model")
@@ -408,7 +446,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", action="store_true", help="also print where a step's time goes, by op group")
     p.set_defaults(func=_bench_train_step)
     p = bsub.add_parser("inference", help="per-action latency of an exported model vs torch eager")
-    p.add_argument("--model", required=True)
+    p.add_argument("--model", required=True, action="append",
+                   help="repeat to time several models (precisions, K) in alternating rounds")
+    p.add_argument("--profile", action="store_true", help="instead: where the first model's time goes, per "
+                   "operator type (onnxruntime's profiler)")
     p.add_argument("--checkpoint", help="also time torch eager on the checkpoint the model was exported from "
                    "(its sha256 must match the model's metadata; needs the [train] extra)")
     p.add_argument("--iters", type=int, default=2000)

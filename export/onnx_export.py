@@ -61,7 +61,8 @@ class GraphBuilder:
 
     def op(self, op_type: str, *inputs: str, n_out: int = 1, **attrs):
         outs = [self._fresh(op_type.lower()) for _ in range(n_out)]
-        self.nodes.append(self.helper.make_node(op_type, list(inputs), outs, **attrs))
+        # named after its output: profiles and the quantizer's node lists can say which node is which
+        self.nodes.append(self.helper.make_node(op_type, list(inputs), outs, name=outs[0], **attrs))
         return outs[0] if n_out == 1 else outs
 
     def _fresh(self, base: str) -> str:
@@ -265,7 +266,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
         C.META_CONTRACT_VERSION: C.CONTRACT_VERSION, C.META_OBS_DIM: str(agent.obs_dim),
         C.META_ACT_DIM: str(agent.act_dim), C.META_ACTION_LOW: json.dumps(info["action_low"]),
         C.META_ACTION_HIGH: json.dumps(info["action_high"]), C.META_N_TIMESTEPS: str(agent.actor.n_timesteps),
-        C.META_CANDIDATES: str(candidates), C.META_ALGO: payload["config"]["algo"],
+        C.META_CANDIDATES: str(candidates), C.META_ALGO: payload["config"]["algo"], C.META_PRECISION: "fp32",
         C.META_DATASET_ID: info["dataset_id"], C.META_DATASET_SHA256: info["sha256"],
         C.META_ENV_ID: info.get("env_id") or "", C.META_TRAINING_STEPS: str(payload["step"]),
         C.META_EVAL_SCORE: str(eval_summary.get("normalized_score_mean", "")),
@@ -297,16 +298,17 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
     return report
 
 
-def stamp_observation_bounds(model: str | Path) -> dict:
-    """Write the observation bounds of the model's own training data into an exported model's metadata
-    (atomically), for models exported before the bounds existed. The dataset named in the metadata
-    must have the sha256 the metadata records. Stale keys that named a file (checkpoint_path) go."""
-    path = Path(model)
+def read_model(path: Path) -> tuple[onnx.ModelProto, dict[str, str]]:
+    """An exported model's graph and metadata, or an ExportError naming the file."""
     try:
         proto = onnx.load(str(path))
     except Exception as exc:  # onnx raises DecodeError and others for foreign files
         raise ExportError(f"model {path} could not be read: {str(exc).splitlines()[0]}") from None
-    meta = {p.key: p.value for p in proto.metadata_props}
+    return proto, {p.key: p.value for p in proto.metadata_props}
+
+
+def model_training_data(path: Path, meta: dict[str, str]):
+    """The Transitions the model was trained on: the dataset its metadata names, with the sha256 it records."""
     if C.META_DATASET_ID not in meta:
         raise ExportError(f"model {path} names no training dataset ({C.META_DATASET_ID})")
     try:
@@ -316,6 +318,16 @@ def stamp_observation_bounds(model: str | Path) -> dict:
     if info.sha256 != meta.get(C.META_DATASET_SHA256):
         raise ExportError(f"model {path} was trained on another copy of {info.dataset_id}: sha256 "
                           f"{info.sha256[:12]} != {meta.get(C.META_DATASET_SHA256, '')[:12]}")
+    return transitions
+
+
+def stamp_observation_bounds(model: str | Path) -> dict:
+    """Write the observation bounds of the model's own training data into an exported model's metadata
+    (atomically), for models exported before the bounds existed. The dataset named in the metadata
+    must have the sha256 the metadata records. Stale keys that named a file (checkpoint_path) go."""
+    path = Path(model)
+    proto, meta = read_model(path)
+    transitions = model_training_data(path, meta)
     meta[C.META_OBS_BOUNDS] = json.dumps(observation_bounds(transitions.observations))
     meta.pop("dmgdp.checkpoint_path", None)
     del proto.metadata_props[:]

@@ -123,6 +123,9 @@ class PolicyRuntime:
             raise ModelError(f"model {self.path}: observation bounds do not fit obs_dim = {self.obs_dim}")
         if self.ood_threshold is not None and not 0.0 <= self.ood_threshold <= 1.0:
             raise ModelError(f"model {self.path}: OOD threshold {self.ood_threshold} is not in [0, 1]")
+        self.precision = self.metadata.get(C.META_PRECISION, "fp32")
+        if self.precision not in C.PRECISIONS:
+            raise ModelError(f"model {self.path} has precision {self.precision!r}, this runtime serves {list(C.PRECISIONS)}")
         self.env_id = self.metadata.get(C.META_ENV_ID) or None
         steps = self.metadata.get(C.META_MAX_EPISODE_STEPS)
         self.max_episode_steps = int(steps) if steps else None

@@ -118,4 +118,13 @@ def test_bench_inference_prints_json_last(checkpoint, tmp_path):
     proc = run_cli("bench", "inference", "--model", str(model), "--checkpoint", str(checkpoint), "--iters", "50")
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert {"onnx_p50_us", "onnx_p99_us", "torch_p50_us", "speedup"} <= set(result)
-    assert result["onnx_p50_us"] > 0 and result["candidates"] == 2
+    assert result["onnx_p50_us"] > 0 and result["candidates"] == 2 and result["precision"] == "fp32"
+    other = tmp_path / "k1.onnx"
+    export_checkpoint(checkpoint, other, candidates=1)
+    both = json.loads(run_cli("bench", "inference", "--model", str(model), "--model", str(other), "--iters", "50")
+                      .stdout.strip().splitlines()[-1])
+    assert [m["candidates"] for m in both["models"]] == [2, 1] and both["models"][0]["speedup_vs_first"] == 1.0
+    profile = json.loads(run_cli("bench", "inference", "--model", str(model), "--profile").stdout.strip().splitlines()[-1])
+    # every node of the graph ran once per call and is counted under its operator type
+    assert profile["calls"] == 300 and round(sum(op["nodes"] for op in profile["ops"].values())) >= 30
+    assert {"Gemm", "Exp"} <= set(profile["ops"]) and 0 < profile["kernel_us"] <= profile["run_p50_us"] * 1.5

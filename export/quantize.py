@@ -1,0 +1,148 @@
+"""`dmgdp quantize`: an exported fp32 model -> int8, checked in closed loop before it is written.
+
+The MatMul / Gemm weights become int8 per output channel; their input activations uint8 with one
+scale per tensor, fixed by calibration on the model's own training data (states, the previous
+pairs, and noise as the runtime draws it). Fixed scales keep every row of a batch a function of its
+own inputs: a dynamic scale, computed from each batch, would let one robot's observation change
+another's action in a fleet. The quantized graph keeps the contract's inputs and outputs.
+
+Two figures decide whether it may serve, both against the fp32 model it came from: the action
+difference on the same inputs (action units), and the normalised score over closed-loop episodes
+with the same seeds, which must lie within `tolerance` points.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+
+from dmgdp_core.checkpoint import atomic_write
+from dmgdp_core.rollout import evaluate_model
+
+from . import contract as C
+from .onnx_export import ExportError, model_training_data, read_model
+from .runtime import action_scale
+
+
+def calibration_feeds(meta: dict[str, str], transitions, batches: int, rows: int, seed: int) -> list[dict]:
+    """Graph inputs from the training data: each row a data state with the pair before it, and fresh noise."""
+    obs_dim, act_dim = int(meta[C.META_OBS_DIM]), int(meta[C.META_ACT_DIM])
+    k, n = int(meta[C.META_CANDIDATES]), int(meta[C.META_N_TIMESTEPS])
+    center, half = action_scale(json.loads(meta[C.META_ACTION_LOW]), json.loads(meta[C.META_ACTION_HIGH]))
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(np.flatnonzero(transitions.has_next), batches * rows, replace=False).reshape(batches, rows)
+    f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)  # noqa: E731
+    return [{C.OBSERVATION: f32(transitions.next_observations[i]),
+             C.NOISE: f32(rng.standard_normal((rows, k, n + 1, act_dim))),
+             C.PREV_OBSERVATION: f32(transitions.observations[i]),
+             C.PREV_ACTION: f32(center + half * transitions.actions[i])} for i in idx]
+
+
+def critic_products(proto: onnx.ModelProto, obs_dim: int, act_dim: int) -> list[str]:
+    """Names of the twin critics' MatMul / Gemm nodes: from the layer that takes (s, a) to q_value. Their
+    int8 error moves the argmax over the K candidates (reports/int8-cpu)."""
+    weights = {t.name: tuple(t.dims) for t in proto.graph.initializer}
+    producers = {out: node for node in proto.graph.node for out in node.output}
+    above, todo = set(), [C.Q_VALUE]  # every node q_value depends on
+    while todo:
+        node = producers.get(todo.pop())
+        if node is not None and node.name not in above:
+            above.add(node.name)
+            todo.extend(node.input)
+    below, frontier = set(), {n.name for n in proto.graph.node if n.op_type in ("Gemm", "MatMul")
+                              and weights.get(n.input[1], (0,))[0] == obs_dim + act_dim}
+    while frontier:  # every node downstream of the critics' first layers
+        below |= frontier
+        outs = {o for n in proto.graph.node if n.name in frontier for o in n.output}
+        frontier = {n.name for n in proto.graph.node if outs & set(n.input)} - below
+    return [n.name for n in proto.graph.node if n.name in above & below and n.op_type in ("Gemm", "MatMul")]
+
+
+def quantize_int8(model_bytes: bytes, feeds: list[dict], keep_fp32: list[str]) -> onnx.ModelProto:
+    """Static QOperator quantization of MatMul / Gemm but the nodes named in `keep_fp32` (the form that
+    ran fastest here: reports/quantization-probe)."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    class Feeds(CalibrationDataReader):
+        def __init__(self):
+            self._it = iter(feeds)
+
+        def get_next(self):
+            return next(self._it, None)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
+        src.write_bytes(model_bytes)
+        quantize_static(str(src), str(dst), Feeds(), quant_format=QuantFormat.QOperator,
+                        op_types_to_quantize=["MatMul", "Gemm"], per_channel=True, nodes_to_exclude=keep_fp32,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+        return onnx.load(str(dst))
+
+
+def action_difference(reference: bytes, candidate: bytes, feeds: list[dict]) -> dict:
+    """max and mean |action| difference (environment units) of two models on the same inputs."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    ref, cand = (ort.InferenceSession(m, options, providers=["CPUExecutionProvider"]) for m in (reference, candidate))
+    diff = np.concatenate([np.abs(ref.run([C.ACTION], f)[0] - cand.run([C.ACTION], f)[0]) for f in feeds])
+    return {"max_abs_action_diff": float(diff.max()), "mean_abs_action_diff": float(diff.mean())}
+
+
+def quantize_model(model: str | Path, out: str | Path, episodes: int = 10, seed: int = 100,
+                   tolerance: float = 1.0, critic: bool = False, calibration_rows: int = 512) -> dict:
+    """Write the int8 form of an fp32 model (atomically) once its closed-loop score is within `tolerance`
+    normalised points of the fp32 model's over the same `episodes` (0: no closed-loop check). The
+    critics stay fp32 unless `critic`."""
+    path = Path(model)
+    proto, meta = read_model(path)
+    for i, node in enumerate(proto.graph.node):  # models exported before nodes had names
+        node.name = node.name or f"{node.op_type.lower()}_n{i}"
+    if meta.get(C.META_PRECISION, "fp32") != "fp32":
+        raise ExportError(f"model {path} is already {meta[C.META_PRECISION]}: quantize its fp32 source")
+    missing = [k for k in C.REQUIRED_META if k not in meta]
+    if missing:
+        raise ExportError(f"model {path} is not a DMGDP policy: metadata lacks {missing}")
+    source = path.read_bytes()
+    transitions = model_training_data(path, meta)
+    rows = max(1, calibration_rows // 8)
+    keep = [] if critic else critic_products(proto, int(meta[C.META_OBS_DIM]), int(meta[C.META_ACT_DIM]))
+    if not critic and not keep:
+        raise ExportError(f"model {path}: no critic layer found (a Gemm / MatMul taking obs_dim + act_dim inputs "
+                          "that q_value depends on)")
+    quantized = quantize_int8(proto.SerializeToString(), calibration_feeds(meta, transitions, 8, rows, seed=0), keep)
+    meta = {**meta, C.META_PRECISION: "int8", C.META_SOURCE_MODEL_SHA256: hashlib.sha256(source).hexdigest()}
+    del quantized.metadata_props[:]
+    onnx.helper.set_model_props(quantized, meta)
+    data = quantized.SerializeToString()
+    report = {"model": str(path), "out": str(out), "precision": "int8", "nodes": len(quantized.graph.node),
+              "fp32_products": len(keep),
+              **action_difference(source, data, calibration_feeds(meta, transitions, 4, rows, seed=1))}
+    if episodes:
+        report.update(closed_loop_check(path, data, episodes, seed, tolerance))
+        if not report["passed"]:
+            raise ExportError(f"int8 model of {path} failed the closed-loop check: {report['measure']} "
+                              f"{report['score']:.2f} against fp32 {report['fp32_score']:.2f} over {episodes} "
+                              f"episodes (seed {seed}), more than {tolerance} points apart; nothing was written")
+    atomic_write(out, lambda f: f.write(data))
+    report["sha256"] = hashlib.sha256(data).hexdigest()
+    return report
+
+
+def closed_loop_check(fp32_model: Path, quantized: bytes, episodes: int, seed: int, tolerance: float) -> dict:
+    """Both models over the same seeded episodes in their environment."""
+    with tempfile.TemporaryDirectory() as tmp:
+        candidate = Path(tmp) / "int8.onnx"
+        candidate.write_bytes(quantized)
+        fp32 = evaluate_model(str(fp32_model), episodes, seed).summary()
+        int8 = evaluate_model(str(candidate), episodes, seed).summary()
+    measure = "normalized_score_mean" if fp32.get("normalized_score_mean") is not None else "return_mean"
+    score, ref = float(int8[measure]), float(fp32[measure])  # without reference scores, returns
+    return {"episodes": episodes, "seed": seed, "measure": measure, "score": score, "fp32_score": ref,
+            "success_rate": int8.get("success_rate"), "fp32_success_rate": fp32.get("success_rate"),
+            "tolerance": tolerance, "passed": abs(score - ref) <= tolerance}

@@ -1,0 +1,73 @@
+"""`dmgdp quantize`: static int8 models that keep the contract, compute each row of a batch on its own,
+and are written only after the closed-loop check against their fp32 source."""
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+
+from export import contract as C
+from export.onnx_export import ExportError
+from export.quantize import quantize_model
+from export.runtime import PolicyRuntime
+from tests.helpers import run_cli
+
+
+@pytest.fixture(scope="module")
+def int8_model(hopper_model, datasets_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("int8") / "hopper-int8.onnx"
+    proc = run_cli("quantize", str(hopper_model), "--out", str(out), "--episodes", "2", "--tolerance", "1000",
+                   env_root=datasets_root)
+    return out, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_an_int8_model_keeps_the_contract_and_says_its_precision_and_source(int8_model, hopper_model):
+    out, report = int8_model
+    proto = onnx.load(str(out))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert meta[C.META_PRECISION] == "int8" and meta[C.META_DATASET_ID] == "test/hopper/random-v0"
+    import hashlib
+    assert meta[C.META_SOURCE_MODEL_SHA256] == hashlib.sha256(hopper_model.read_bytes()).hexdigest()
+    ops = {n.op_type for n in proto.graph.node}
+    assert "QLinearMatMul" in ops or "QGemm" in ops, ops  # the products really are int8
+    runtime = PolicyRuntime(out, seed=0)
+    assert runtime.precision == "int8" and PolicyRuntime(hopper_model).precision == "fp32"
+    assert report["passed"] and report["episodes"] == 2 and report["measure"] == "normalized_score_mean"
+    # the twin critics (4 layers each) stay fp32: their error would move the choice among the candidates
+    assert report["fp32_products"] == 8 and sum(n.op_type == "Gemm" for n in proto.graph.node) == 8
+    # in action units, at most the action range (2 here): a candidate switch moves the action that far
+    assert 0 < report["mean_abs_action_diff"] <= report["max_abs_action_diff"] <= 2.0 + 1e-6
+
+
+def test_each_row_of_an_int8_batch_depends_on_its_own_inputs_only(int8_model):
+    """Fixed activation scales: a fleet's robots cannot change each other's actions through the batch."""
+    runtime = PolicyRuntime(int8_model[0], seed=0)
+    rng = np.random.default_rng(3)
+    lo, hi = runtime.obs_low, runtime.obs_high
+    obs = (lo + (hi - lo) * rng.uniform(0.3, 0.7, (6, runtime.obs_dim))).astype(np.float32)
+    obs[5] *= 40.0  # one far-off row, which a per-batch scale would spread to the others
+    noise = rng.standard_normal((6, runtime.candidates, runtime.n_timesteps + 1, runtime.act_dim)).astype(np.float32)
+    prev_a = np.zeros((6, runtime.act_dim), np.float32)
+    feed = lambda rows: {C.OBSERVATION: obs[rows], C.NOISE: noise[rows], C.PREV_OBSERVATION: obs[rows],  # noqa: E731
+                         C.PREV_ACTION: prev_a[rows]}
+    batch = runtime.session.run(None, feed(slice(0, 6)))
+    for row in range(5):
+        alone = runtime.session.run(None, feed(slice(row, row + 1)))
+        for got, want in zip(batch, alone):
+            np.testing.assert_allclose(got[row], want[0], rtol=0, atol=1e-6)
+
+
+def test_a_model_that_fails_the_closed_loop_check_is_not_written(hopper_model, minari_env, tmp_path):
+    out = tmp_path / "never.onnx"
+    with pytest.raises(ExportError, match="failed the closed-loop check.*nothing was written"):
+        quantize_model(hopper_model, out, episodes=1, tolerance=-1.0)
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_only_fp32_models_with_their_data_quantize(int8_model, hopper_model, minari_env, tmp_path, monkeypatch):
+    with pytest.raises(ExportError, match="already int8"):
+        quantize_model(int8_model[0], tmp_path / "twice.onnx", episodes=0)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty"))
+    with pytest.raises(ExportError, match="test/hopper/random-v0.*not found"):
+        quantize_model(hopper_model, tmp_path / "nodata.onnx", episodes=0)
