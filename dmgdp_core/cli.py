@@ -107,7 +107,7 @@ def _quantize(args: argparse.Namespace) -> int:
     from export.quantize import quantize_model
 
     r = quantize_model(args.model, args.out, episodes=args.episodes, seed=args.seed, tolerance=args.tolerance,
-                       critic=args.critic)
+                       critic=args.critic, check=not args.skip_check)
     print(f"int8 against fp32 on the same inputs: max |action diff| {r['max_abs_action_diff']:.3g}, "
           f"mean {r['mean_abs_action_diff']:.3g} (action units)")
     if "passed" in r:
@@ -342,8 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "written only if its closed-loop score is within --tolerance of the fp32 model's")
     p.add_argument("model", help="the fp32 .onnx model (its dataset must match the sha256 in its metadata)")
     p.add_argument("--out", required=True, help="the int8 .onnx file to write (atomically)")
-    p.add_argument("--episodes", type=int, default=10, help="closed-loop episodes of each model (0: no check)")
-    p.add_argument("--seed", type=int, default=100, help="episode k resets with seed + k, for both models")
+    p.add_argument("--episodes", type=int, default=10, help="closed-loop episodes of each model")
+    p.add_argument("--seed", type=int, default=0, help="episode k resets with seed + k, for both models")
+    p.add_argument("--skip-check", action="store_true", help="write the int8 model without the closed-loop check")
     p.add_argument("--tolerance", type=float, default=1.0, help="largest normalised-score gap that passes")
     p.add_argument("--critic", action="store_true", help="quantize the critics too (faster; their error moves the "
                    "choice among the K candidates)")

@@ -32,7 +32,7 @@ from .runtime import action_scale
 
 def calibration_feeds(meta: dict[str, str], transitions, batches: int, rows: int, seed: int) -> list[dict]:
     """Graph inputs from the training data: each row a data state with the pair before it, and fresh noise."""
-    obs_dim, act_dim = int(meta[C.META_OBS_DIM]), int(meta[C.META_ACT_DIM])
+    act_dim = int(meta[C.META_ACT_DIM])
     k, n = int(meta[C.META_CANDIDATES]), int(meta[C.META_N_TIMESTEPS])
     center, half = action_scale(json.loads(meta[C.META_ACTION_LOW]), json.loads(meta[C.META_ACTION_HIGH]))
     rng = np.random.default_rng(seed)
@@ -94,11 +94,14 @@ def action_difference(reference: bytes, candidate: bytes, feeds: list[dict]) -> 
     return {"max_abs_action_diff": float(diff.max()), "mean_abs_action_diff": float(diff.mean())}
 
 
-def quantize_model(model: str | Path, out: str | Path, episodes: int = 10, seed: int = 100,
-                   tolerance: float = 1.0, critic: bool = False, calibration_rows: int = 512) -> dict:
+def quantize_model(model: str | Path, out: str | Path, episodes: int = 10, seed: int = 0,
+                   tolerance: float = 1.0, critic: bool = False, check: bool = True,
+                   calibration_rows: int = 512) -> dict:
     """Write the int8 form of an fp32 model (atomically) once its closed-loop score is within `tolerance`
-    normalised points of the fp32 model's over the same `episodes` (0: no closed-loop check). The
-    critics stay fp32 unless `critic`."""
+    normalised points of the fp32 model's over the same `episodes` (unless not `check`). The critics
+    stay fp32 unless `critic`."""
+    if check and episodes < 1:
+        raise ValueError(f"the closed-loop check needs at least one episode, got {episodes}")
     path = Path(model)
     proto, meta = read_model(path)
     for i, node in enumerate(proto.graph.node):  # models exported before nodes had names
@@ -123,7 +126,7 @@ def quantize_model(model: str | Path, out: str | Path, episodes: int = 10, seed:
     report = {"model": str(path), "out": str(out), "precision": "int8", "nodes": len(quantized.graph.node),
               "fp32_products": len(keep),
               **action_difference(source, data, calibration_feeds(meta, transitions, 4, rows, seed=1))}
-    if episodes:
+    if check:
         report.update(closed_loop_check(path, data, episodes, seed, tolerance))
         if not report["passed"]:
             raise ExportError(f"int8 model of {path} failed the closed-loop check: {report['measure']} "

@@ -67,7 +67,7 @@ def test_a_model_that_fails_the_closed_loop_check_is_not_written(hopper_model, m
 
 def test_only_fp32_models_with_their_data_quantize(int8_model, hopper_model, minari_env, tmp_path, monkeypatch):
     with pytest.raises(ExportError, match="already int8"):
-        quantize_model(int8_model[0], tmp_path / "twice.onnx", episodes=0)
+        quantize_model(int8_model[0], tmp_path / "twice.onnx", check=False)
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty"))
     with pytest.raises(ExportError, match="test/hopper/random-v0.*not found"):
-        quantize_model(hopper_model, tmp_path / "nodata.onnx", episodes=0)
+        quantize_model(hopper_model, tmp_path / "nodata.onnx", check=False)
