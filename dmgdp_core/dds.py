@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import faulthandler
+import os
+import threading
 import time
 
 import rclpy
@@ -11,6 +15,26 @@ RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": Reliabilit
                # rclpy's sensor-data profile: best effort, volatile; its depth is the `depth` given here
                "sensor_data": ReliabilityPolicy.BEST_EFFORT}
 WARN_EVERY_S = 5.0  # the nodes' throttle for a warning that repeats
+
+
+SHUTDOWN_GRACE_S = 5.0  # after a stop, a node's process exits within this even if DDS teardown hangs
+
+
+@contextlib.contextmanager
+def exit_guard(code: int, grace_s: float = SHUTDOWN_GRACE_S):
+    """Around a node's teardown: DDS teardown may hang (README, "What it guarantees"), and a stop must
+    still end the process. A timer thread exits with `code` after `grace_s`; should the hang hold the
+    GIL, so that no Python thread runs, faulthandler's native watchdog writes every thread's stack and
+    exits 1 after twice that."""
+    guard = threading.Timer(grace_s, os._exit, args=(code,))
+    guard.daemon = True
+    guard.start()
+    faulthandler.dump_traceback_later(2 * grace_s, exit=True)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+        guard.cancel()
 
 
 def keep_last_qos(reliability: str, depth: int, parameter: str = "qos_reliability") -> QoSProfile:

@@ -92,3 +92,14 @@ def test_closed_loop_stopped_or_killed_leaves_no_node_behind(hopper_model, datas
     while any(_alive(c) for c in children) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(_alive(c) for c in children), f"orphaned nodes after {sig!r}: {children}"
+
+
+def test_a_teardown_that_hangs_still_ends_the_process_with_its_code():
+    """Both nodes tear down inside exit_guard: a hung DDS teardown cannot keep a stopped node alive."""
+    hang = ("import time; from dmgdp_core.dds import exit_guard\n"
+            "with exit_guard(7, grace_s=0.5):\n    time.sleep(60)\n")
+    start = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", hang], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 7 and time.monotonic() - start < 20, proc.stderr
+    quick = "from dmgdp_core.dds import exit_guard\nwith exit_guard(7, grace_s=0.5):\n    pass\nprint('done')\n"
+    assert subprocess.run([sys.executable, "-c", quick], cwd=ROOT, capture_output=True, text=True).stdout == "done\n"

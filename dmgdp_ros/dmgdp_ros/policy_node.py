@@ -22,7 +22,6 @@ while the node keeps serving. Only numpy and onnxruntime do the work here (throu
 
 from __future__ import annotations
 
-import faulthandler
 import os
 import re
 import signal
@@ -45,7 +44,7 @@ from rclpy.task import Future
 from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
 
-from dmgdp_core.dds import RELIABILITY, WARN_EVERY_S, keep_last_qos
+from dmgdp_core.dds import RELIABILITY, SHUTDOWN_GRACE_S, WARN_EVERY_S, exit_guard, keep_last_qos
 from dmgdp_core.goals import DESIRED_GOAL
 from export.runtime import OUT_OF_BOUNDS, ModelError, PolicyRuntime
 
@@ -643,7 +642,6 @@ class PolicyNode(LifecycleNode):
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_PERIOD_S = 0.1  # the longest a stop request waits for the executor to look at it
-SHUTDOWN_GRACE_S = 5.0  # after a stop, the process exits within this even if DDS teardown hangs
 
 
 def main(args=None) -> int:
@@ -676,20 +674,12 @@ def _run(args) -> int:
         if not stop.is_set():
             node, code = _serve_until(stop)
     finally:
-        # DDS teardown may hang (README, "What it guarantees"): a stop must still end the process.
-        # The timer exits with the code after the grace period; should the hang hold the GIL, so that no
-        # Python thread runs, faulthandler's native watchdog writes every thread's stack and exits 1.
-        guard = threading.Timer(SHUTDOWN_GRACE_S, os._exit, args=(code,))
-        guard.daemon = True
-        guard.start()
-        faulthandler.dump_traceback_later(2 * SHUTDOWN_GRACE_S, exit=True)
-        if node is not None:
-            if code == 0:  # a stop (a node that could not configure said why already)
-                node.get_logger().info("stopping")
-            node.destroy_node()
-        rclpy.try_shutdown()
-        faulthandler.cancel_dump_traceback_later()
-        guard.cancel()
+        with exit_guard(code):
+            if node is not None:
+                if code == 0:  # a stop (a node that could not configure said why already)
+                    node.get_logger().info("stopping")
+                node.destroy_node()
+            rclpy.try_shutdown()
     return code
 
 

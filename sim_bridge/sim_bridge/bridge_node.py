@@ -32,7 +32,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 
 from dmgdp_core import transition_msg
-from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos, spin_until, wait_for_peer
+from dmgdp_core.dds import WARN_EVERY_S, exit_guard, keep_last_qos, spin_until, wait_for_peer
 from dmgdp_core.goals import DESIRED_GOAL, flatten, observation_parts, register_envs, space_sizes
 from dmgdp_core.scores import normalized_score, reference_scores
 
@@ -320,21 +320,24 @@ def main(args=None) -> int:
 
 def _run(args) -> int:
     rclpy.init(args=args)
-    node = None
+    node, code = None, 2  # 2: stopped (a signal, or anything raised) before the run ended
     try:
         try:
             node = BridgeNode()
         except ValueError as exc:
             rclpy.logging.get_logger("sim_bridge").fatal(f"cannot start: {exc}")
-            return 1
-        return 0 if node.run() else 1
+            code = 1
+        else:
+            code = 0 if node.run() else 1
     except (KeyboardInterrupt, ExternalShutdownException):
-        return 2
+        pass
     finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
+        with exit_guard(code):  # the process ends even if DDS teardown hangs
+            if node is not None:
+                node.close()
+                node.destroy_node()
+            rclpy.try_shutdown()
+    return code
 
 
 if __name__ == "__main__":
