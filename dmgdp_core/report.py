@@ -1,8 +1,9 @@
 """`dmgdp report SWEEP_DIR`: the paper's tables from a sweep's run folders.
 
-Writes report.md and report.csv (rows datasets, columns algorithms, final normalised score
-mean +- std over seeds, the best in each row in bold), one learning-curve PNG per dataset, and
-lambda.png (score against lambda, like Figure 2) when lambda was swept.
+Writes report.md and report.csv (rows datasets, columns algorithms, final normalised score and, for
+goal-reaching runs, the success rate, mean +- std over seeds, the best in each row in bold), one
+learning-curve PNG per dataset, and lambda.png (score against lambda, like Figure 2) when lambda
+was swept.
 """
 
 from __future__ import annotations
@@ -18,13 +19,15 @@ from .plots import pyplot
 from .sweep import SESSIONS
 
 
-def _read_eval(run: Path) -> list[tuple[int, float]]:
+def _read_eval(run: Path) -> list[tuple[int, float, float | None]]:
+    """(step, normalised score, success rate or None) per evaluation of a run."""
     path = run / "eval.csv"
     if not path.exists():
         return []
     with open(path, newline="") as f:
-        return [(int(r["step"]), float(r["eval/normalized_score"])) for r in csv.DictReader(f)
-                if r.get("eval/normalized_score")]
+        return [(int(r["step"]), float(r["eval/normalized_score"]),
+                 float(r["eval/success_rate"]) if r.get("eval/success_rate") else None)
+                for r in csv.DictReader(f) if r.get("eval/normalized_score")]
 
 
 def collect_runs(sweep_dir: str | Path) -> list[dict]:
@@ -35,12 +38,15 @@ def collect_runs(sweep_dir: str | Path) -> list[dict]:
         if not config_path.exists():
             continue
         config = json.loads(config_path.read_text())
-        curve = _read_eval(run)
+        evals = _read_eval(run)
+        curve = [(step, score) for step, score, _ in evals]
+        finished = bool(evals) and evals[-1][0] >= config["steps"]
         label = run.name.split("__")[1]  # the trial's algo, or its variant's name (sweep.trial_name)
         runs.append({"name": run.name, "dataset": config["dataset"], "algo": config["algo"], "label": label,
                      "seed": config["seed"],
                      "lam": config["lam"], "config": config, "curve": curve,
-                     "final": curve[-1][1] if curve and curve[-1][0] >= config["steps"] else None})
+                     "final": evals[-1][1] if finished else None,
+                     "final_success": evals[-1][2] if finished else None})
     return runs
 
 
@@ -61,30 +67,28 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
     sweep = json.loads((sweep_dir / "sweep.json").read_text()) if (sweep_dir / "sweep.json").exists() else {}
     swept = {k for k, v in sweep.get("grid", {}).items() if len(v) > 1}
     table: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    success: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     missing = []
     for run in runs:
         if run["final"] is None:
             missing.append(run["name"])
             continue
         table[run["dataset"]][column_name(run, swept)].append(run["final"])
+        if run["final_success"] is not None:  # goal-reaching tasks
+            success[run["dataset"]][column_name(run, swept)].append(run["final_success"])
     columns = sorted({c for row in table.values() for c in row})
-    md_rows, csv_rows = [], []
-    for dataset in sorted(table):
-        cells, means = [], {c: np.mean(table[dataset][c]) for c in columns if table[dataset].get(c)}
-        best = max(means.values()) if means else None
-        for c in columns:
-            scores = table[dataset].get(c)
-            if not scores:
-                cells.append("")
-                continue
-            text = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}"
-            cells.append(f"**{text}**" if means[c] == best else text)
-            csv_rows.append({"dataset": dataset, "column": c, "mean": f"{np.mean(scores):.3f}",
-                             "std": f"{np.std(scores):.3f}", "seeds": len(scores)})
-        md_rows.append(f"| {dataset} | " + " | ".join(cells) + " |")
+    md_rows, csv_rows = _table_rows(table, columns, "{:.1f}", csv_rows := [])
     lines = [f"# {title or sweep.get('name', sweep_dir.name)}", "", preamble, _setup_line(sweep, runs), "",
              "Final D4RL-normalised score, mean ± std over seeds (n per cell in report.csv); best per row in bold.", "",
              "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *md_rows, ""]
+    if success:
+        rows, _ = _table_rows(success, columns, "{:.0%}", [])
+        lines += ["Final success rate (the goal reached within the episode), mean ± std over seeds.", "",
+                  "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *rows, ""]
+        for row in csv_rows:
+            rates = success.get(row["dataset"], {}).get(row["column"])
+            row.update(success_mean=f"{np.mean(rates):.3f}" if rates else "",
+                       success_std=f"{np.std(rates):.3f}" if rates else "")
     if missing:
         lines += [f"Not finished (left out): {', '.join(missing)}", ""]
     lines += _sessions_section(sweep_dir)
@@ -95,11 +99,32 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
     lines += [f"![{p.stem}]({p.name})" for p in plots]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     with open(out / "report.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["dataset", "column", "mean", "std", "seeds"])
+        writer = csv.DictWriter(f, fieldnames=["dataset", "column", "mean", "std", "seeds"]
+                                + (["success_mean", "success_std"] if success else []))
         writer.writeheader()
         writer.writerows(csv_rows)
     return {"report": str(out / "report.md"), "rows": len(md_rows), "columns": columns,
             "plots": [str(p) for p in plots], "unfinished": missing}
+
+
+def _table_rows(table: dict[str, dict[str, list[float]]], columns: list[str], fmt: str,
+                csv_rows: list[dict]) -> tuple[list[str], list[dict]]:
+    """Markdown rows (mean ± std, the best mean of a row in bold) and, appended to csv_rows, one CSV row per cell."""
+    md_rows = []
+    for dataset in sorted(table):
+        cells, means = [], {c: np.mean(table[dataset][c]) for c in columns if table[dataset].get(c)}
+        best = max(means.values()) if means else None
+        for c in columns:
+            values = table[dataset].get(c)
+            if not values:
+                cells.append("")
+                continue
+            text = f"{fmt.format(np.mean(values))} ± {fmt.format(np.std(values))}"
+            cells.append(f"**{text}**" if means[c] == best else text)
+            csv_rows.append({"dataset": dataset, "column": c, "mean": f"{np.mean(values):.3f}",
+                             "std": f"{np.std(values):.3f}", "seeds": len(values)})
+        md_rows.append(f"| {dataset} | " + " | ".join(cells) + " |")
+    return md_rows, csv_rows
 
 
 def _setup_line(sweep: dict, runs: list[dict]) -> str:

@@ -151,3 +151,24 @@ def test_a_dataset_folder_named_relative_to_the_sweep_is_located_for_ray_trials(
     assert moved["dataset_path"] == str(tmp_path / "runs/datasets/maze/umaze-v0")
     assert trial_name(moved) == trial_name(point) == "runs-datasets-maze-umaze-v0__bc__seed1"
     assert located({**point, "dataset": "d4rlgen/hopper/medium-v0"}) == {**point, "dataset": "d4rlgen/hopper/medium-v0"}
+
+
+def test_the_report_gives_the_success_rate_of_goal_reaching_runs(tmp_path):
+    from dmgdp_core.report import write_report
+
+    sweep = tmp_path / "sweep"
+    for algo, seed, finals in (("dql", 1, (20.0, 0.6)), ("dql", 2, (30.0, 0.8)), ("bc", 1, (10.0, 0.5))):
+        run = sweep / "runs" / f"maze__{algo}__seed{seed}"
+        run.mkdir(parents=True)
+        config = {"dataset": "pointmaze/umaze-v0", "algo": algo, "seed": seed, "lam": 1.0, "steps": 100,
+                  "eval_episodes": 20, "eval_candidates": 50}
+        (run / "config.json").write_text(json.dumps(config))
+        (run / "eval.csv").write_text("step,eval/return_mean,eval/return_std,eval/normalized_score,eval/success_rate\n"
+                                      f"50,1,0,5.0,0.1\n100,1,0,{finals[0]},{finals[1]}\n")
+    report = write_report(sweep, out_dir=tmp_path / "out")
+    table = (tmp_path / "out" / "report.md").read_text()
+    assert "| pointmaze/umaze-v0 | 10.0 ± 0.0 | **25.0 ± 5.0** |" in table
+    assert "Final success rate" in table and "| pointmaze/umaze-v0 | 50% ± 0% | **70% ± 10%** |" in table
+    rows = (tmp_path / "out" / "report.csv").read_text().splitlines()
+    assert rows[0] == "dataset,column,mean,std,seeds,success_mean,success_std" and rows[2].endswith(",0.700,0.100")
+    assert report["columns"] == ["bc", "dql"]
