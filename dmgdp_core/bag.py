@@ -183,7 +183,7 @@ def bag_to_minari(bag: str | Path, dataset_id: str, env_id: str | None = None, t
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    from .collect import _datasets_root
+    from .collect import _datasets_root, written_whole
 
     transitions, custom = read_transitions(bag, topic)
     env_id = env_id or custom.get(META_ENV_ID)
@@ -207,6 +207,7 @@ def bag_to_minari(bag: str | Path, dataset_id: str, env_id: str | None = None, t
             if dataset_id in minari.list_local_datasets():
                 raise FileExistsError(f"dataset {dataset_id} already exists under "
                                       f"{os.environ.get('MINARI_DATASETS_PATH')}")
+        with written_whole(dataset_id, root):
             minari.create_dataset_from_buffers(
                 dataset_id, buffers, env=env, eval_env=env, algorithm_name=f"closed-loop recording {Path(bag).name}",
                 ref_min_score=ref[0] if ref else None, ref_max_score=ref[1] if ref else None,

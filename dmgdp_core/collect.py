@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
@@ -31,6 +33,29 @@ def _datasets_root(root: str | os.PathLike | None):
             os.environ.pop("MINARI_DATASETS_PATH")
         else:
             os.environ["MINARI_DATASETS_PATH"] = old
+
+
+@contextmanager
+def written_whole(dataset_id: str, root: str | os.PathLike | None):
+    """Minari writes a dataset in place, file by file, so a failure halfway left a folder that the next
+    run took for an existing dataset. Here it writes into a hidden staging root inside the datasets
+    folder (Minari lists no hidden folders), and the finished dataset moves into place in one rename."""
+    final_root = Path(root or os.environ.get("MINARI_DATASETS_PATH") or Path.home() / ".minari" / "datasets").resolve()
+    final_root.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=final_root))
+    (staging / dataset_id).parent.mkdir(parents=True, exist_ok=True)  # combine_datasets makes only the last
+    try:
+        with _datasets_root(staging):
+            yield
+        target = final_root / dataset_id
+        target.parent.mkdir(parents=True, exist_ok=True)
+        for namespace in Path(dataset_id).parents:  # Minari's namespace metadata, where it is new
+            made, kept = staging / namespace / "namespace_metadata.json", final_root / namespace / "namespace_metadata.json"
+            if str(namespace) != "." and made.exists() and not kept.exists():
+                shutil.copyfile(made, kept)
+        os.rename(staging / dataset_id, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def record_dataset(env_id: str, dataset_id: str, steps: int, policy: Callable[[np.ndarray], np.ndarray] | None = None,
@@ -71,16 +96,19 @@ def record_dataset(env_id: str, dataset_id: str, steps: int, policy: Callable[[n
                                      truncations=np.asarray(truncs)))
         total += len(actions)
     ref = ref or reference_scores(env_id)
+    try:
+        with written_whole(dataset_id, root):
+            minari.create_dataset_from_buffers(
+                dataset_id, buffers, env=env, eval_env=eval_env,
+                algorithm_name=algorithm_name or ("random" if policy is None else "policy"),
+                ref_min_score=ref[0] if ref else None, ref_max_score=ref[1] if ref else None,
+                description=description, author="dmgdp", author_email="dmgdp@localhost",
+                code_permalink="https://localhost/dmgdp")
+    finally:
+        env.close()
+        eval_env.close()
     with _datasets_root(root):
-        dataset = minari.create_dataset_from_buffers(
-            dataset_id, buffers, env=env, eval_env=eval_env,
-            algorithm_name=algorithm_name or ("random" if policy is None else "policy"),
-            ref_min_score=ref[0] if ref else None, ref_max_score=ref[1] if ref else None,
-            description=description, author="dmgdp", author_email="dmgdp@localhost",
-            code_permalink="https://localhost/dmgdp")
-    env.close()
-    eval_env.close()
-    return dataset
+        return minari.load_dataset(dataset_id)
 
 
 def controller_reference_scores(env_id: str, episodes: int = 20, seed: int = 10_000) -> tuple[float, float]:
@@ -168,7 +196,10 @@ def combine(dataset_id: str, sources: list[str], root: str | os.PathLike | None 
         envs = {d.spec.env_spec.id if d.spec.env_spec else None for d in loaded}
         if len(envs) != 1:
             raise ValueError(f"the sources come from different environments: {sorted(map(str, envs))}")
-        combined = minari.combine_datasets(loaded, new_dataset_id=dataset_id)
+    with written_whole(dataset_id, root):
+        minari.combine_datasets(loaded, new_dataset_id=dataset_id)
+    with _datasets_root(root):
+        combined = minari.load_dataset(dataset_id)
     parts = [{"dataset_id": d.spec.dataset_id, "episodes": d.total_episodes, "transitions": int(d.total_steps),
               "return_mean": float(np.mean([np.sum(ep.rewards) for ep in d.iterate_episodes()]))} for d in loaded]
     return {"dataset_id": dataset_id, "episodes": combined.total_episodes, "transitions": int(combined.total_steps),

@@ -54,3 +54,21 @@ def test_combine_datasets_makes_one_mixture_the_trainer_can_load(tmp_path, monke
     mixed = run_cli("combine-datasets", "--dataset-id", "mine/x/y-v0", "mine/hopper/a-v0", "mine/cheetah/c-v0",
                     "--root", str(root), check=False)
     assert mixed.returncode == 2 and "different environments" in mixed.stderr
+
+
+def test_a_dataset_that_fails_halfway_leaves_nothing_behind(tmp_path):
+    """Minari writes file by file: the dataset appears under its id only once it is whole."""
+    import pytest
+
+    from dmgdp_core.collect import written_whole
+
+    root = tmp_path / "minari"
+    with pytest.raises(OSError, match="disk full"):
+        with written_whole("mine/hopper/half-v0", root):
+            partial = os.environ["MINARI_DATASETS_PATH"]  # where Minari writes meanwhile
+            os.makedirs(os.path.join(partial, "mine/hopper/half-v0/data"))
+            raise OSError("disk full")
+    assert list(root.iterdir()) == [], "neither the half-written dataset nor its staging folder is left"
+    with written_whole("mine/hopper/whole-v0", root):
+        os.makedirs(os.path.join(os.environ["MINARI_DATASETS_PATH"], "mine/hopper/whole-v0/data"))
+    assert sorted(p.name for p in root.iterdir()) == ["mine"] and (root / "mine/hopper/whole-v0/data").is_dir()
