@@ -49,7 +49,7 @@ from dmgdp_core.goals import DESIRED_GOAL
 from export.runtime import OUT_OF_BOUNDS, ModelError, PolicyRuntime
 
 from .observations import OBSERVATION_TYPES, JointStateReader, from_multi_array
-from .robot import MAX_RATE_HZ, Robot
+from .robot import MAX_RATE_HZ, NOT_ACTIVE, Robot
 from .safety import SAFE_ACTIONS, CommandLimits
 from .sources import ObservationAssembler, parse_source
 
@@ -493,13 +493,19 @@ class PolicyNode(LifecycleNode):
                 if not self._watchdog_stop.is_set():
                     self.get_logger().error(f"watchdog: {exc}", throttle_duration_sec=WARN_EVERY_S)
 
-    def _on_enable_all(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+    def enable_robots(self, robots: list[Robot], armed: bool) -> bool:
+        """Arm or disarm `robots`; False, and nothing changes, while the node is not active."""
         with self.lock:
             if not self.active:
-                response.success, response.message = False, "not active: activate the node first"
-                return response
-            for robot in self.robots:
-                robot.enable(bool(request.data))
+                return False
+            for robot in robots:
+                robot.enable(armed)
+        return True
+
+    def _on_enable_all(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        if not self.enable_robots(self.robots, bool(request.data)):
+            response.success, response.message = False, NOT_ACTIVE
+            return response
         response.success = True
         response.message = f"{len(self.robots)} robots " + ("armed" if request.data else "disarmed")
         self.get_logger().info(response.message)

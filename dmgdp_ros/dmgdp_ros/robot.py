@@ -38,6 +38,9 @@ RATE_SMOOTHING = 0.1  # event mode: the command period is an average of observat
 MAX_RATE_HZ = 10_000.0
 
 
+NOT_ACTIVE = "not active: activate the node first"  # ~/enable's answer before activation
+
+
 class Robot:
     def __init__(self, node, name: str, seed: int):
         self.node, self.name, self.p = node, name, node.p
@@ -284,17 +287,15 @@ class Robot:
             self.publish(self.safe_action())
 
     def on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
-        with self.node.lock:
-            if not self.node.active:
-                response.success, response.message = False, "not active: activate the node first"
-                return response
-            self.enable(bool(request.data))
+        if not self.node.enable_robots([self], bool(request.data)):
+            response.success, response.message = False, NOT_ACTIVE
+            return response
         response.success, response.message = True, "armed" if request.data else "disarmed: repeating the safe action"
         self.node.get_logger().info(f"{self.name + ': ' if self.name else ''}{response.message}")
         return response
 
     def enable(self, armed: bool) -> None:
-        """Lock held."""
+        """Lock held (PolicyNode.enable_robots)."""
         self.armed = armed
         if not armed:
             self.holding = True
