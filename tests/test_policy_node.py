@@ -108,6 +108,24 @@ def test_timer_mode_acts_on_new_observations_and_repeats_the_safe_action(start, 
     assert probe.status_where(lambda v: v["timeouts"] == "1")["armed"] == "false"
 
 
+def test_a_re_armed_timer_node_waits_for_an_observation_newer_than_the_arming(start, node_models):
+    node, probe = start(model_path=node_models["k1"], mode="timer", rate_hz=40.0, observation_timeout_s=5.0,
+                        on_timeout="zero")
+    probe.send(OBS)
+    probe.idle(0.3)
+    assert call_enable(probe, False).success
+    probe.send(OBS * 0.5)  # comes while disarmed: never acted on
+    probe.idle(0.3)
+    assert call_enable(probe, True).success
+    count = len(probe.actions)
+    probe.idle(0.3)
+    assert len(probe.actions) > count and all(not a.any() for a in probe.actions[count:]), "held the safe action"
+    assert probe.status_where(lambda v: v["received"] == "2")["processed"] == "1"
+    probe.send(OBS * 0.25)
+    probe.idle(0.3)
+    assert probe.status_where(lambda v: v["received"] == "3")["processed"] == "2" and probe.actions[-1].any()
+
+
 def test_reset_starts_a_new_episode_and_limits_shape_the_action(start, node_models):
     node, probe = start(model_path=node_models["k1"], action_max=[0.5, 0.5, 0.5], seed=2)
     reference = PolicyRuntime(node_models["k1"], seed=2)

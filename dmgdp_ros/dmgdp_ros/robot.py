@@ -300,8 +300,10 @@ class Robot:
         if not armed:
             self.holding = True
             self.publish(self.safe_action())
-        elif not self.stale:
-            self.holding = False
+        else:
+            self.new_observation = False  # timer mode: act on the next observation, not one from while disarmed
+            if not self.stale:
+                self.holding = False
         self.counters["enabled" if armed else "disabled"] += 1
 
     def on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
