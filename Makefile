@@ -49,6 +49,9 @@ bench: $(STAMP)
 	$(VENV)/bin/dmgdp bench train-step --algo dmgdp --obs-dim 17 --act-dim 6 --batch 256 --actor-update both
 	$(VENV)/bin/dmgdp bench train-step --algo dql --obs-dim 17 --act-dim 6 --batch 256 --actor-update both
 	$(VENV)/bin/dmgdp bench train-step --algo dql --obs-dim 17 --act-dim 6 --batch 256 --precision fp32 --compile both
+	$(VENV)/bin/dmgdp quantize $(MODEL) --out runs/bench/int8.onnx --skip-check
+	$(VENV)/bin/dmgdp bench inference --model $(MODEL) --model runs/bench/int8.onnx
+	$(VENV)/bin/dmgdp bench inference --model $(MODEL) --profile
 	$(VENV)/bin/dmgdp bench ros --model $(MODEL)
 	$(VENV)/bin/dmgdp bench closed-loop --model $(MODEL) --env HalfCheetah-v5 --realtime-episodes 3 --rate-hz 125
 
