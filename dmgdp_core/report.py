@@ -40,11 +40,12 @@ def collect_runs(sweep_dir: str | Path) -> list[dict]:
         config = json.loads(config_path.read_text())
         evals = _read_eval(run)
         curve = [(step, score) for step, score, _ in evals]
+        success_curve = [(step, rate) for step, _, rate in evals if rate is not None]
         finished = bool(evals) and evals[-1][0] >= config["steps"]
         label = run.name.split("__")[1]  # the trial's algo, or its variant's name (sweep.trial_name)
         runs.append({"name": run.name, "dataset": config["dataset"], "algo": config["algo"], "label": label,
                      "seed": config["seed"],
-                     "lam": config["lam"], "config": config, "curve": curve,
+                     "lam": config["lam"], "config": config, "curve": curve, "success_curve": success_curve,
                      "final": evals[-1][1] if finished else None,
                      "final_success": evals[-1][2] if finished else None})
     return runs
@@ -164,20 +165,24 @@ def _plot_curves(out: Path, runs: list[dict], swept: set[str]) -> list[Path]:
 
     paths = []
     for dataset in sorted({r["dataset"] for r in runs}):
-        fig, ax = plt.subplots(figsize=(8, 4))
-        groups: dict[str, list[list[tuple[int, float]]]] = defaultdict(list)
-        for run in runs:
-            if run["dataset"] == dataset and run["curve"]:
-                groups[column_name(run, swept)].append(run["curve"])
-        for name, curves in sorted(groups.items()):
-            steps = sorted({s for c in curves for s, _ in c})
-            values = [[dict(c).get(s, np.nan) for s in steps] for c in curves]
-            mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
-            ax.plot(steps, mean, marker="o", markersize=3, label=name)  # markers: evaluations are sparse
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
-        ax.set(xlabel="gradient steps", ylabel="normalised score", title=dataset)
-        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # beside the axes, off the curves
-        ax.grid(alpha=0.3)
+        mine = [r for r in runs if r["dataset"] == dataset]
+        kinds = [("curve", "normalised score")] + ([("success_curve", "success rate")]
+                                                    if any(r["success_curve"] for r in mine) else [])
+        fig, axes = plt.subplots(1, len(kinds), figsize=(8 * len(kinds), 4), squeeze=False)
+        for ax, (key, ylabel) in zip(axes[0], kinds):
+            groups: dict[str, list[list[tuple[int, float]]]] = defaultdict(list)
+            for run in mine:
+                if run[key]:
+                    groups[column_name(run, swept)].append(run[key])
+            for name, curves in sorted(groups.items()):
+                steps = sorted({s for c in curves for s, _ in c})
+                values = [[dict(c).get(s, np.nan) for s in steps] for c in curves]
+                mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+                ax.plot(steps, mean, marker="o", markersize=3, label=name)  # markers: evaluations are sparse
+                ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+            ax.set(xlabel="gradient steps", ylabel=ylabel, title=dataset)
+            ax.grid(alpha=0.3)
+        axes[0][-1].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # beside the axes
         path = out / f"curves_{dataset.replace('/', '_')}.png"
         fig.tight_layout()
         fig.savefig(path, dpi=120, bbox_inches="tight")

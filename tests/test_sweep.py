@@ -172,3 +172,5 @@ def test_the_report_gives_the_success_rate_of_goal_reaching_runs(tmp_path):
     rows = (tmp_path / "out" / "report.csv").read_text().splitlines()
     assert rows[0] == "dataset,column,mean,std,seeds,success_mean,success_std" and rows[2].endswith(",0.700,0.100")
     assert report["columns"] == ["bc", "dql"]
+    curves = tmp_path / "out" / "curves_pointmaze_umaze-v0.png"  # score and success rate side by side
+    assert str(curves) in report["plots"] and curves.stat().st_size > 0
