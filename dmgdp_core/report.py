@@ -78,12 +78,12 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
         if run["final_success"] is not None:  # goal-reaching tasks
             success[run["dataset"]][column_name(run, swept)].append(run["final_success"])
     columns = sorted({c for row in table.values() for c in row})
-    md_rows, csv_rows = _table_rows(table, columns, "{:.1f}", csv_rows := [])
+    md_rows, csv_rows = _table_rows(table, columns, "{:.1f}")
     lines = [f"# {title or sweep.get('name', sweep_dir.name)}", "", preamble, _setup_line(sweep, runs), "",
              "Final D4RL-normalised score, mean ± std over seeds (n per cell in report.csv); best per row in bold.", "",
              "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *md_rows, ""]
     if success:
-        rows, _ = _table_rows(success, columns, "{:.0%}", [])
+        rows, _ = _table_rows(success, columns, "{:.0%}")
         lines += ["Final success rate (the goal reached within the episode), mean ± std over seeds.", "",
                   "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *rows, ""]
         for row in csv_rows:
@@ -108,10 +108,10 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
             "plots": [str(p) for p in plots], "unfinished": missing}
 
 
-def _table_rows(table: dict[str, dict[str, list[float]]], columns: list[str], fmt: str,
-                csv_rows: list[dict]) -> tuple[list[str], list[dict]]:
-    """Markdown rows (mean ± std, the best mean of a row in bold) and, appended to csv_rows, one CSV row per cell."""
-    md_rows = []
+def _table_rows(table: dict[str, dict[str, list[float]]], columns: list[str],
+                fmt: str) -> tuple[list[str], list[dict]]:
+    """Markdown rows (mean ± std, the best mean of a row in bold) and one CSV row per cell."""
+    md_rows, csv_rows = [], []
     for dataset in sorted(table):
         cells, means = [], {c: np.mean(table[dataset][c]) for c in columns if table[dataset].get(c)}
         best = max(means.values()) if means else None
