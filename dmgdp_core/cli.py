@@ -2,7 +2,7 @@
 
 Serving commands (eval MODEL.onnx, closed-loop, collect --model, bench inference|ros|closed-loop|ood)
 run without torch; training commands (train, eval CHECKPOINT, export, toy, sweep, report,
-upgrade-checkpoint, stamp-bounds, bench train-step) need the [train] extra."""
+upgrade-checkpoint, stamp-bounds, calibrate-ood, bench train-step) need the [train] extra."""
 
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ def _export(args: argparse.Namespace) -> int:
 
     joints = [j.strip() for j in args.action_joint_names.split(",")] if args.action_joint_names else None
     report = export_checkpoint(args.checkpoint, args.out, candidates=args.candidates, verify=args.verify,
-                               action_joint_names=joints)
+                               action_joint_names=joints, calibrate_ood=args.calibrate_ood)
     diff = report.get("max_abs_action_diff")
     print(f"wrote {args.out}: {report['nodes']} nodes, K = {args.candidates}"
           + (f", verified against torch: max |action diff| = {diff:.2e}" if diff is not None else ""))
@@ -123,6 +123,18 @@ def _stamp_bounds(args: argparse.Namespace) -> int:
 
     r = stamp_observation_bounds(args.model)
     print(f"wrote observation bounds into {r['model']} (sha256 {r['sha256']})")
+    print(json.dumps(r))
+    return 0
+
+
+def _calibrate_ood(args: argparse.Namespace) -> int:
+    from export.onnx_export import calibrate_ood_score
+
+    r = calibrate_ood_score(args.model, args.out)
+    q = r["ood_quantiles"]
+    print(f"wrote {r['out']} (sha256 {r['sha256']}): ood_score = min(tail of D, tail of the state's distance to "
+          f"{r['ood_calibration']['centres']} training states); as served on training pairs q01 {q['q01']:.4g} "
+          f"(the threshold), q50 {q['q50']:.4g}")
     print(json.dumps(r))
     return 0
 
@@ -333,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=50,
                    help="K sampled actions, argmax over min-Q in the graph (the same default as eval)")
     p.add_argument("--verify", action="store_true", help="compare with torch first (max |diff| <= 1e-5)")
+    p.add_argument("--no-ood-calibration", dest="calibrate_ood", action="store_false",
+                   help="serve D itself as the OOD score, without the state distance and the tails "
+                        "(export/ood_calibration.py)")
     p.add_argument("--action-joint-names", metavar="J1,J2,..",
                    help="the robot joint each action commands, in action order (default: the simulator's "
                         "actuated joints); a node that names its joints must name these")
@@ -354,6 +369,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "before they existed (its dataset must match the sha256 in its metadata)")
     p.add_argument("model")
     p.set_defaults(func=_stamp_bounds)
+
+    p = sub.add_parser("calibrate-ood", help="calibrate the OOD score of a model exported without it: D and "
+                       "the state's distance to the training states as tail probabilities (export/ood_calibration.py), "
+                       "and its threshold; its dataset must match the sha256 in its metadata")
+    p.add_argument("model")
+    p.add_argument("--out", help="write here instead of replacing the model (atomically)")
+    p.set_defaults(func=_calibrate_ood)
 
     p = sub.add_parser("upgrade-checkpoint", help="convert a format-1 checkpoint (pickled numpy state) to the "
                        "safe format 2; it unpickles the file, so only for files you trust")

@@ -10,8 +10,11 @@ Inputs (float32):
 Outputs (float32):
   action     [B, act_dim]   chosen action, clipped to the environment's bounds
   q_value    [B]            min(Q1, Q2) of the chosen action (0 for models without a critic selection)
-  ood_score  [B]            discriminator D on (prev_observation, prev_action, observation, action):
-                            near 1 looks like the training data, near 0 does not (1 where no D exists)
+  ood_score  [B]            how much the step looks like the training data, near 1 like it, near 0 not:
+                            where META_OOD_CALIBRATION is set, the smaller of two tail probabilities
+                            (of D on (prev_observation, prev_action, observation, action), and of the
+                            observation's distance to the training states); otherwise D itself (1
+                            where no D exists)
 """
 
 CONTRACT_VERSION = "1"
@@ -45,7 +48,11 @@ META_CHECKPOINT_SHA256 = "dmgdp.checkpoint_sha256"
 META_CONFIG = "dmgdp.config"
 META_MAX_EPISODE_STEPS = "dmgdp.max_episode_steps"  # the time limit the training data was recorded with
 META_REF_SCORES = "dmgdp.ref_scores"  # JSON [random, expert] returns for the normalised score
-META_OOD_QUANTILES = "dmgdp.ood_quantiles"  # JSON {"q01": .., "q05": .., "q50": ..} of D over the training pairs
+# JSON {"q01": .., "q05": .., "q50": ..} of ood_score over the training pairs, fed as the runtime feeds them
+META_OOD_QUANTILES = "dmgdp.ood_quantiles"
+# JSON: how ood_score was calibrated (export/ood_calibration.py: the state distance's centres and both
+# tails); absent: ood_score is D itself, as models exported before the calibration serve it
+META_OOD_CALIBRATION = "dmgdp.ood_calibration"
 META_OOD_THRESHOLD = "dmgdp.ood_threshold"  # default alarm threshold: the 1 % quantile
 # JSON {"low": [..], "high": [..]}: per-dimension observation bounds, the training data's min and max
 # widened by OBS_BOUNDS_MARGIN times their range on each side. Outside them the model knows nothing.

@@ -33,6 +33,7 @@ from dmgdp_core.scores import reference_scores
 
 from . import contract as C
 from .runtime import action_scale
+from .ood_calibration import calibrate
 
 OPSET = 18
 
@@ -219,20 +220,6 @@ def _training_data(dataset: str):
         return None
 
 
-def _ood_quantiles(agent, normalizer: Normalizer, t, samples: int = 20_000) -> dict | None:
-    """Quantiles of D over the training data's neighbour pairs, so users can threshold the OOD score."""
-    if agent.discriminator is None or t is None:
-        return None
-    idx = np.flatnonzero(t.has_next)
-    idx = np.random.default_rng(0).choice(idx, min(samples, len(idx)), replace=False)
-    with torch.no_grad():
-        d = agent.discriminator(torch.from_numpy(normalizer.normalize(t.observations[idx])),
-                                torch.from_numpy(t.actions[idx]),
-                                torch.from_numpy(normalizer.normalize(t.next_observations[idx])),
-                                torch.from_numpy(t.next_actions[idx])).numpy()
-    return {f"q{p:02d}": float(np.quantile(d, p / 100)) for p in (1, 5, 50)}
-
-
 def observation_bounds(observations: np.ndarray, margin: float = C.OBS_BOUNDS_MARGIN) -> dict:
     """The data's per-dimension min and max, each pushed out by `margin` times the range (at least
     `margin` times 1e-3 for a constant dimension): a real state of the same robot stays far inside."""
@@ -243,9 +230,11 @@ def observation_bounds(observations: np.ndarray, margin: float = C.OBS_BOUNDS_MA
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int = 1, verify: bool = False,
                       verify_samples: int = 64, tolerance: float = 1e-5,
-                      action_joint_names: list[str] | None = None) -> dict:
+                      action_joint_names: list[str] | None = None, calibrate_ood: bool = True) -> dict:
     """Write the ONNX model atomically; with `verify`, compare it with torch first and refuse a mismatch.
-    The action joint names default to the simulator's actuated joints (none where it cannot be made)."""
+    The action joint names default to the simulator's actuated joints (none where it cannot be made).
+    With `calibrate_ood` (and the training data at hand), the OOD score is the calibrated one of
+    export/ood_calibration.py; without, it is D itself."""
     if candidates < 1:
         raise ExportError(f"candidates must be >= 1, got {candidates}")
     agent, payload = agent_from_checkpoint(checkpoint)
@@ -256,11 +245,10 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
     agent.eval()
     normalizer = Normalizer.from_dict(payload["normalizer"])
     graph = build_graph(agent, normalizer, info["action_low"], info["action_high"], candidates)
+    data = _training_data(payload["config"]["dataset"])
     model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", OPSET)],
                                    producer_name="dmgdp")
     model.ir_version = 8
-    data = _training_data(payload["config"]["dataset"])
-    quantiles = _ood_quantiles(agent, normalizer, data)
     eval_summary = payload.get("eval") or {}
     meta = {
         C.META_CONTRACT_VERSION: C.CONTRACT_VERSION, C.META_OBS_DIM: str(agent.obs_dim),
@@ -282,9 +270,8 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
         meta[C.META_OBSERVATION_PARTS] = json.dumps(info["observation_parts"])
     if data is not None:
         meta[C.META_OBS_BOUNDS] = json.dumps(observation_bounds(data.observations))
-    if quantiles:
-        meta[C.META_OOD_QUANTILES] = json.dumps(quantiles)
-        meta[C.META_OOD_THRESHOLD] = str(quantiles["q01"])
+    if data is not None and calibrate_ood:
+        meta.update(calibrate(model, meta, data))
     onnx.helper.set_model_props(model, meta)
     onnx.checker.check_model(model)
     data = model.SerializeToString()
@@ -335,6 +322,24 @@ def stamp_observation_bounds(model: str | Path) -> dict:
     data = proto.SerializeToString()
     atomic_write(path, lambda f: f.write(data))
     return {"model": str(path), "sha256": hashlib.sha256(data).hexdigest(), **json.loads(meta[C.META_OBS_BOUNDS])}
+
+
+def calibrate_ood_score(model: str | Path, out: str | Path | None = None) -> dict:
+    """Calibrate the OOD score of a model exported without it (export/ood_calibration.py) on the model's
+    own training data (its sha256 must match the metadata). Written atomically to `out`, or over the model."""
+    path = Path(model)
+    proto, meta = read_model(path)
+    if C.META_OOD_CALIBRATION in meta:
+        raise ExportError(f"model {path}'s OOD score is already calibrated ({meta[C.META_OOD_CALIBRATION]})")
+    meta.update(calibrate(proto, meta, model_training_data(path, meta)))
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, meta)
+    onnx.checker.check_model(proto)
+    data = proto.SerializeToString()
+    atomic_write(out or path, lambda f: f.write(data))
+    return {"model": str(path), "out": str(out or path), "sha256": hashlib.sha256(data).hexdigest(),
+            "ood_calibration": json.loads(meta[C.META_OOD_CALIBRATION]),
+            "ood_quantiles": json.loads(meta[C.META_OOD_QUANTILES])}
 
 
 def verify_model(model_bytes: bytes, agent, normalizer, info, candidates: int, samples: int) -> float:

@@ -14,7 +14,6 @@ with the same seeds, which must lie within `tolerance` points.
 from __future__ import annotations
 
 import hashlib
-import json
 import tempfile
 from pathlib import Path
 
@@ -27,21 +26,7 @@ from dmgdp_core.rollout import evaluate_model
 
 from . import contract as C
 from .onnx_export import ExportError, model_training_data, read_model
-from .runtime import action_scale
-
-
-def calibration_feeds(meta: dict[str, str], transitions, batches: int, rows: int, seed: int) -> list[dict]:
-    """Graph inputs from the training data: each row a data state with the pair before it, and fresh noise."""
-    act_dim = int(meta[C.META_ACT_DIM])
-    k, n = int(meta[C.META_CANDIDATES]), int(meta[C.META_N_TIMESTEPS])
-    center, half = action_scale(json.loads(meta[C.META_ACTION_LOW]), json.loads(meta[C.META_ACTION_HIGH]))
-    rng = np.random.default_rng(seed)
-    idx = rng.choice(np.flatnonzero(transitions.has_next), batches * rows, replace=False).reshape(batches, rows)
-    f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)  # noqa: E731
-    return [{C.OBSERVATION: f32(transitions.next_observations[i]),
-             C.NOISE: f32(rng.standard_normal((rows, k, n + 1, act_dim))),
-             C.PREV_OBSERVATION: f32(transitions.observations[i]),
-             C.PREV_ACTION: f32(center + half * transitions.actions[i])} for i in idx]
+from .ood_calibration import NODE_PREFIX, served_feeds
 
 
 def critic_products(proto: onnx.ModelProto, obs_dim: int, act_dim: int) -> list[str]:
@@ -118,14 +103,17 @@ def quantize_model(model: str | Path, out: str | Path, episodes: int = 10, seed:
     if not critic and not keep:
         raise ExportError(f"model {path}: no critic layer found (a Gemm / MatMul taking obs_dim + act_dim inputs "
                           "that q_value depends on)")
-    quantized = quantize_int8(proto.SerializeToString(), calibration_feeds(meta, transitions, 8, rows, seed=0), keep)
+    # the OOD distance's products: squared distances need more than one uint8 scale can hold
+    support = [n.name for n in proto.graph.node if n.name.startswith(NODE_PREFIX) and n.op_type == "MatMul"]
+    quantized = quantize_int8(proto.SerializeToString(), served_feeds(meta, transitions, 8, rows, seed=0),
+                              keep + support)
     meta = {**meta, C.META_PRECISION: "int8", C.META_SOURCE_MODEL_SHA256: hashlib.sha256(source).hexdigest()}
     del quantized.metadata_props[:]
     onnx.helper.set_model_props(quantized, meta)
     data = quantized.SerializeToString()
     report = {"model": str(path), "out": str(out), "precision": "int8", "nodes": len(quantized.graph.node),
               "fp32_products": len(keep),
-              **action_difference(source, data, calibration_feeds(meta, transitions, 4, rows, seed=1))}
+              **action_difference(source, data, served_feeds(meta, transitions, 4, rows, seed=1))}
     if check:
         report.update(closed_loop_check(path, data, episodes, seed, tolerance))
         if not report["passed"]:

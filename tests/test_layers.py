@@ -20,7 +20,7 @@ LAYERS = [
     # the trainer (torch)
     "dmgdp_core.native", "dmgdp_core.losses", "dmgdp_core.replay", "dmgdp_core.schedule", "dmgdp_core.networks",
     "dmgdp_core.policies", "dmgdp_core.agent", "dmgdp_core.checkpoint", "dmgdp_core.plots", "dmgdp_core.evaluate",
-    "dmgdp_core.train", "export.onnx_export", "export.quantize",
+    "dmgdp_core.train", "export.ood_calibration", "export.onnx_export", "export.quantize",
     # tools
     "dmgdp_core.bench", "dmgdp_core.bench_inference", "dmgdp_core.collect", "dmgdp_core.ood", "dmgdp_core.toy",
     "dmgdp_core.sweep", "dmgdp_core.report", "dmgdp_core.bench_ros", "dmgdp_core.bench_fleet", "dmgdp_core.bag", "dmgdp_core.closed_loop",

@@ -324,7 +324,7 @@ class Robot:
         elif self.last_obs_time is None:
             message = "waiting for observations"
         if threshold is not None and self.last_ood is not None and not self.last_ood >= threshold:  # NaN too
-            level, message = DiagnosticStatus.WARN, f"out of distribution: D = {self.last_ood:.3g} < {threshold:.3g}"
+            level, message = DiagnosticStatus.WARN, f"out of distribution: OOD score {self.last_ood:.3g} < {threshold:.3g}"
         if self.outside_bounds:
             level, message = DiagnosticStatus.WARN, f"observation outside the model's bounds ({p['out_of_bounds']})"
         if node.active and not self.armed:

@@ -3,7 +3,8 @@ Calibration methods over all MatMul / Gemm; "no-critic" excluded nothing (the sh
 import json, sys, time, tempfile, numpy as np, onnx
 from pathlib import Path
 from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static, CalibrationMethod
-from export.quantize import calibration_feeds, action_difference
+from export.quantize import action_difference
+from export.ood_calibration import served_feeds as calibration_feeds
 from export.onnx_export import read_model, model_training_data
 from export.runtime import PolicyRuntime
 from dmgdp_core.rollout import evaluate_model

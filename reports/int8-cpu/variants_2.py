@@ -4,7 +4,8 @@ import json, sys, time, numpy as np, onnx
 from pathlib import Path
 from onnx import numpy_helper
 from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
-from export.quantize import calibration_feeds, action_difference
+from export.quantize import action_difference
+from export.ood_calibration import served_feeds as calibration_feeds
 from export.onnx_export import read_model, model_training_data
 from export.runtime import PolicyRuntime
 from dmgdp_core.rollout import evaluate_model

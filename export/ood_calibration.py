@@ -1,0 +1,189 @@
+"""The served OOD score: the discriminator's pair score and a state term, each as a tail probability.
+
+The discriminator D scores a (previous state, previous action, state, action) pair. Trained to tell the
+data's pairs from the policy's own, it has no reason to score a state the data never visits as
+unlikely: on random-action roll-outs of HalfCheetah it ranked such states *above* the policy's own
+(AUROC 0.20, reports/dmgdp-vs-dql/notes.md). So the served score also asks whether the state itself
+lies where the training states lie, and puts both questions on one scale, the share of training
+pairs (fed as served: the policy's action in the last slot) that look less like the data:
+
+    z(s)     = (s - mu) / sigma                    the data's per-dimension standardisation
+    m(s)     = min_j ||z(s) - c_j||^2              squared distance to the nearest of M training states
+                                                   (a random subset; its quantiles on other states)
+    t_m(s)   = min(1, 0.5 exp(-(m(s) - m50) / b_m)),   b_m = (m99 - m50) / ln 50
+    t_D(x)   = min(1, 0.5 exp((D(x) - D50) / b_D)),     b_D = (D50 - D01) / ln 50
+    ood_score = min(t_D(pair), t_m(s))             (t_m alone for a model without D)
+
+Each t is an exponential tail through the data's median (0.5) and its 1 % point (0.01), so either
+term alone can flag a case: shuffled pairs through D, noisy or never-visited states through m. A
+nearest-neighbour distance rather than one ellipsoid, because a gait's states lie on a cycle and an
+ellipsoid around it holds states the data never had (reports/ood-calibration). The threshold
+(`dmgdp.ood_threshold`) is the 1 % quantile of the final score over training pairs as served.
+
+The term is a graph transform fitted on the raw observations, so it applies to a fresh export and to
+a model exported without it (`dmgdp calibrate-ood`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+from onnx import helper, numpy_helper
+
+from . import contract as C
+from .runtime import action_scale
+
+NODE_PREFIX = "ood_calibration_"  # the transform's nodes: `dmgdp quantize` keeps them fp32
+PAIR_SCORE = "ood_calibration_pair_score"  # the graph's former ood_score (D, or 1), before the transform
+CENTRES = 4096  # M: the distance costs B x M x obs_dim multiply-adds per call (70 k for HalfCheetah)
+CALIBRATION_ROWS = 4096
+TAIL_AT_Q01 = 0.01
+
+
+@dataclass(frozen=True)
+class Tail:
+    """t(x) = min(1, 0.5 exp(sign (x - median) / b)): 0.5 at the data's median, 0.01 at its 1 % point
+    (`sign` = +1 where low values are rare, as for D; -1 where high ones are, as for a distance)."""
+    median: float
+    scale: float  # b
+    sign: float
+
+    @classmethod
+    def through(cls, median: float, one_percent: float, sign: float) -> Tail | None:
+        """The tail through the median and the 1 % point; None where the two coincide (a constant score)."""
+        spread = sign * (median - one_percent)
+        return cls(median, spread / math.log(0.5 / TAIL_AT_Q01), sign) if spread > 1e-9 else None
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return np.minimum(1.0, 0.5 * np.exp(self.sign * (np.asarray(x, np.float64) - self.median) / self.scale))
+
+
+@dataclass(frozen=True)
+class StateDistance:
+    """m(s): squared standardised distance to the nearest of M training states."""
+    mean: np.ndarray  # [obs_dim]
+    std: np.ndarray  # [obs_dim]
+    centres: np.ndarray  # [M, obs_dim], standardised
+
+    @classmethod
+    def fit(cls, observations: np.ndarray, seed: int = 0) -> tuple[StateDistance, np.ndarray]:
+        """The distance, and its values on as many other training states (a centre is at 0 from itself)."""
+        x = np.asarray(observations, np.float64)
+        mean = x.mean(axis=0)
+        std = np.maximum(x.std(axis=0), 1e-6)  # a constant dimension (a fixed goal) stays strict, not infinite
+        order = np.random.default_rng(seed).permutation(len(x))
+        m = min(CENTRES, len(x) // 2)
+        distance = cls(mean, std, (x[order[:m]] - mean) / std)
+        return distance, distance(x[order[m:2 * m]])
+
+    def __call__(self, observations: np.ndarray) -> np.ndarray:
+        z = (np.atleast_2d(np.asarray(observations, np.float64)) - self.mean) / self.std
+        return np.maximum(((z ** 2).sum(axis=1, keepdims=True) - 2 * z @ self.centres.T
+                           + (self.centres ** 2).sum(axis=1)).min(axis=1), 0.0)
+
+
+@dataclass(frozen=True)
+class OodCalibration:
+    distance: StateDistance
+    state_tail: Tail
+    pair_tail: Tail | None  # None: the pair score is constant (no D)
+
+    def score(self, pair_scores: np.ndarray, observations: np.ndarray) -> np.ndarray:
+        """The served ood_score from the former one (D) and the observation, in numpy."""
+        t = self.state_tail(self.distance(observations))
+        return t if self.pair_tail is None else np.minimum(self.pair_tail(pair_scores), t)
+
+    def describe(self) -> str:
+        """The metadata value (JSON): how the score was made; the centres live in the graph."""
+        tail = lambda t: None if t is None else {"median": t.median, "scale": t.scale}  # noqa: E731
+        return json.dumps({"centres": len(self.distance.centres), "state_distance": tail(self.state_tail),
+                           "pair_score": tail(self.pair_tail), "tail_at_q01": TAIL_AT_Q01})
+
+
+def fit_calibration(model_bytes: bytes, meta: dict[str, str], transitions) -> OodCalibration:
+    """Fit both tails on the training data: m's on held-out states, D's on training pairs as served."""
+    distance, held_out = StateDistance.fit(transitions.observations)
+    state_tail = Tail.through(float(np.median(held_out)), float(np.quantile(held_out, 0.99)), sign=-1.0)
+    state_tail = state_tail or Tail(float(np.median(held_out)), 1e-6, -1.0)  # all states alike: only they pass
+    pairs = served_scores(model_bytes, meta, transitions)
+    pair_tail = Tail.through(float(np.median(pairs)), float(np.quantile(pairs, 0.01)), sign=1.0)
+    return OodCalibration(distance, state_tail, pair_tail)
+
+
+def add_calibration(graph: onnx.GraphProto, calibration: OodCalibration) -> None:
+    """Rewire the graph so that ood_score is min(t_D(former score), t_m(observation))."""
+    if any(n.name.startswith(NODE_PREFIX) for n in graph.node):
+        raise ValueError("the graph's OOD score is already calibrated")
+    producer = next(n for n in graph.node if C.OOD_SCORE in n.output)
+    producer.output[list(producer.output).index(C.OOD_SCORE)] = PAIR_SCORE
+
+    def const(name: str, value) -> str:
+        value = np.asarray(value)
+        value = value if value.dtype == np.int64 else value.astype(np.float32)
+        graph.initializer.append(numpy_helper.from_array(value, NODE_PREFIX + name))
+        return NODE_PREFIX + name
+
+    def node(op: str, *inputs: str, out: str | None = None, **attrs) -> str:
+        out = out or f"{NODE_PREFIX}{op.lower()}_{len(graph.node)}"
+        graph.node.append(helper.make_node(op, list(inputs), [out], name=NODE_PREFIX + out.removeprefix(NODE_PREFIX),
+                                           **attrs))
+        return out
+
+    def tail(x: str, t: Tail, name: str) -> str:  # min(1, 0.5 exp(sign (x - median) / b))
+        exponent = node("Mul", node("Sub", x, const(f"{name}_median", t.median)), const(f"{name}_rate", t.sign / t.scale))
+        return node("Min", node("Mul", node("Exp", exponent), const(f"{name}_half", 0.5)), const(f"{name}_one", 1.0))
+
+    d = calibration.distance
+    z = node("Mul", node("Sub", C.OBSERVATION, const("mean", d.mean)), const("inv_std", 1.0 / d.std))
+    axis = const("axis", np.array([1], np.int64))
+    z_sq = node("ReduceSum", node("Mul", z, z), axis, keepdims=1)  # [B, 1]
+    cross = node("MatMul", z, const("centres_t_x_neg2", -2.0 * d.centres.T))  # [B, M]
+    m = node("ReduceMin", node("Add", node("Add", cross, z_sq), const("centres_sq", (d.centres ** 2).sum(axis=1))),
+             axis, keepdims=0)  # [B]
+    state = tail(m, calibration.state_tail, "state")
+    if calibration.pair_tail is None:
+        node("Identity", state, out=C.OOD_SCORE)
+    else:
+        node("Min", tail(PAIR_SCORE, calibration.pair_tail, "pair"), state, out=C.OOD_SCORE)
+
+
+def served_feeds(meta: dict[str, str], transitions, batches: int, rows: int, seed: int) -> list[dict]:
+    """Graph inputs from the training data: each row a data state with the pair before it, and fresh noise,
+    as the runtime feeds a stream. At most as many rows as the data has pairs."""
+    act_dim = int(meta[C.META_ACT_DIM])
+    k, n = int(meta[C.META_CANDIDATES]), int(meta[C.META_N_TIMESTEPS])
+    center, half = action_scale(json.loads(meta[C.META_ACTION_LOW]), json.loads(meta[C.META_ACTION_HIGH]))
+    rng = np.random.default_rng(seed)
+    pairs = np.flatnonzero(transitions.has_next)
+    rows = min(rows, len(pairs) // batches)
+    idx = rng.choice(pairs, batches * rows, replace=False).reshape(batches, rows)
+    f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)  # noqa: E731
+    return [{C.OBSERVATION: f32(transitions.next_observations[i]),
+             C.NOISE: f32(rng.standard_normal((rows, k, n + 1, act_dim))),
+             C.PREV_OBSERVATION: f32(transitions.observations[i]),
+             C.PREV_ACTION: f32(center + half * transitions.actions[i])} for i in idx]
+
+
+def served_scores(model_bytes: bytes, meta: dict[str, str], transitions, seed: int = 0) -> np.ndarray:
+    """The model's ood_score over CALIBRATION_ROWS training pairs fed as the runtime feeds them."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+    feeds = served_feeds(meta, transitions, batches=CALIBRATION_ROWS // 256, rows=256, seed=seed)
+    return np.concatenate([session.run([C.OOD_SCORE], f)[0] for f in feeds])
+
+
+def calibrate(proto: onnx.ModelProto, meta: dict[str, str], transitions) -> dict[str, str]:
+    """Calibrate a model's OOD score in place (graph) and return the metadata that says how: the fitted
+    tails, and the final score's quantiles as served with the default alarm threshold, its 1 % point."""
+    calibration = fit_calibration(proto.SerializeToString(), meta, transitions)
+    add_calibration(proto.graph, calibration)
+    final = served_scores(proto.SerializeToString(), meta, transitions, seed=1)
+    quantiles = {f"q{p:02d}": float(np.quantile(final, p / 100)) for p in (1, 5, 50)}
+    return {C.META_OOD_CALIBRATION: calibration.describe(), C.META_OOD_QUANTILES: json.dumps(quantiles),
+            C.META_OOD_THRESHOLD: str(quantiles["q01"])}

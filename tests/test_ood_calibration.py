@@ -1,0 +1,116 @@
+"""The calibrated OOD score: the tails and the distance by hand, the graph against numpy, export with
+and without it, calibrating an older model, and the threshold as served."""
+
+import json
+import math
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+
+from export import contract as C
+from export.ood_calibration import NODE_PREFIX, PAIR_SCORE, StateDistance, Tail, fit_calibration, served_feeds
+from export.onnx_export import ExportError, calibrate_ood_score, model_training_data, read_model
+from tests.helpers import run_cli
+
+
+def test_a_tail_is_one_half_at_the_median_and_one_percent_at_the_one_percent_point():
+    low_is_rare = Tail.through(median=0.5, one_percent=0.2, sign=1.0)  # as for D
+    assert low_is_rare.scale == pytest.approx(0.3 / math.log(50))
+    assert low_is_rare(np.array([0.5, 0.2, 0.9]))[:2] == pytest.approx([0.5, 0.01])
+    assert low_is_rare(np.array([0.9]))[0] == 1.0  # capped
+    high_is_rare = Tail.through(median=1.0, one_percent=8.0, sign=-1.0)  # as for a distance
+    assert high_is_rare(np.array([1.0, 8.0, 15.0])) == pytest.approx([0.5, 0.01, 0.01 / 50])
+    assert Tail.through(1.0, 1.0, sign=1.0) is None  # a constant score (no D): no tail
+
+
+def test_the_state_distance_is_the_nearest_standardised_training_state():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((400, 3)) * [1.0, 10.0, 0.1] + [0.0, 5.0, -1.0]
+    distance, held_out = StateDistance.fit(x)
+    assert distance.centres.shape == (200, 3) and held_out.shape == (200,)
+    point = np.array([[0.3, 2.0, -1.05]])
+    z = (point - x.mean(axis=0)) / x.std(axis=0)
+    brute = min(float(((z[0] - c) ** 2).sum()) for c in distance.centres)
+    assert distance(point)[0] == pytest.approx(brute, rel=1e-6)
+    assert (held_out > 0).all()  # no held-out state is a centre
+
+
+def test_a_constant_dimension_keeps_the_distance_finite_and_strict():
+    x = np.random.default_rng(1).standard_normal((1000, 3))
+    x[:, 2] = 7.0  # a fixed goal coordinate
+    distance, _ = StateDistance.fit(x)
+    assert np.isfinite(distance.centres).all()
+    assert distance(np.array([[0.0, 0.0, 7.1]]))[0] > 1e6
+
+
+def _with_pair_output(path) -> ort.InferenceSession:
+    """The model with its former ood_score (D, before the calibration) as a fourth output."""
+    proto = onnx.load(str(path))
+    proto.graph.output.append(onnx.helper.make_tensor_value_info(PAIR_SCORE, onnx.TensorProto.FLOAT, ["batch"]))
+    return ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
+
+
+def _data(path, datasets_root, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(datasets_root))
+    _, meta = read_model(path)
+    return meta, model_training_data(path, meta)
+
+
+@pytest.fixture(scope="module")
+def plain_model(hopper_model, datasets_root, tmp_path_factory):
+    """The hopper model's checkpoint exported without the calibration: ood_score is D."""
+    plain = tmp_path_factory.mktemp("plain") / "plain.onnx"
+    run_cli("export", str(hopper_model.parent / "run" / "checkpoint.pt"), "--out", str(plain), "--candidates", "2",
+            "--no-ood-calibration", env_root=datasets_root)
+    return plain
+
+
+def test_the_graph_serves_the_smaller_tail_of_d_and_of_the_state(hopper_model, plain_model, datasets_root, monkeypatch):
+    meta, t = _data(hopper_model, datasets_root, monkeypatch)
+    described = json.loads(meta[C.META_OOD_CALIBRATION])
+    assert described["centres"] == min(4096, len(t.observations) // 2) and described["pair_score"] is not None
+    calibration = fit_calibration(onnx.load(str(plain_model)).SerializeToString(), meta, t)  # as the export fitted it
+    assert calibration.state_tail.median == pytest.approx(described["state_distance"]["median"])
+    feeds = served_feeds(meta, t, 1, 64, seed=3)[0]
+    far = feeds[C.OBSERVATION].copy()
+    far[:8] += 10 * t.observations.std(axis=0)  # eight rows far from every training state
+    feeds = {**feeds, C.OBSERVATION: far}
+    _, _, ood, pair = _with_pair_output(hopper_model).run(None, feeds)
+    np.testing.assert_allclose(ood, calibration.score(pair, far), rtol=1e-4, atol=1e-7)
+    assert (ood[:8] < 1e-6).all()
+    assert np.median(ood[8:]) > 0.1  # the data's own steps: spread over (0, 1), not flagged
+
+
+def test_without_the_calibration_the_score_is_d_and_calibrating_later_gives_the_export(
+        hopper_model, plain_model, datasets_root, monkeypatch, tmp_path):
+    meta_plain, t = _data(plain_model, datasets_root, monkeypatch)
+    assert C.META_OOD_CALIBRATION not in meta_plain
+    assert not any(n.name.startswith(NODE_PREFIX) for n in onnx.load(str(plain_model)).graph.node)
+    feeds = served_feeds(meta_plain, t, 1, 64, seed=4)[0]
+    d_alone = ort.InferenceSession(str(plain_model), providers=["CPUExecutionProvider"]).run([C.OOD_SCORE], feeds)[0]
+    _, _, _, pair = _with_pair_output(hopper_model).run(None, feeds)
+    np.testing.assert_allclose(d_alone, pair, rtol=1e-6)
+
+    calibrated = tmp_path / "calibrated.onnx"
+    r = calibrate_ood_score(plain_model, calibrated)
+    want = ort.InferenceSession(str(hopper_model), providers=["CPUExecutionProvider"]).run(None, feeds)
+    got = ort.InferenceSession(str(calibrated), providers=["CPUExecutionProvider"]).run(None, feeds)
+    for w, g in zip(want, got):
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-7)
+    _, meta = read_model(calibrated)
+    assert json.loads(meta[C.META_OOD_QUANTILES]) == r["ood_quantiles"]
+    assert meta[C.META_OOD_THRESHOLD] == str(r["ood_quantiles"]["q01"])
+    with pytest.raises(ExportError, match="already calibrated"):
+        calibrate_ood_score(calibrated)
+
+
+def test_the_threshold_flags_about_one_percent_of_training_pairs_as_served(hopper_model, datasets_root, monkeypatch):
+    meta, t = _data(hopper_model, datasets_root, monkeypatch)
+    threshold = float(meta[C.META_OOD_THRESHOLD])
+    assert threshold == json.loads(meta[C.META_OOD_QUANTILES])["q01"] < json.loads(meta[C.META_OOD_QUANTILES])["q50"]
+    session = ort.InferenceSession(str(hopper_model), providers=["CPUExecutionProvider"])
+    # other noise than the calibration's (the tiny dataset has fewer pairs than the calibration takes)
+    fresh = np.concatenate([session.run([C.OOD_SCORE], f)[0] for f in served_feeds(meta, t, 4, 256, seed=9)])
+    assert 0.0 < np.mean(fresh < threshold) < 0.05
