@@ -132,9 +132,10 @@ def _calibrate_ood(args: argparse.Namespace) -> int:
 
     r = calibrate_ood_score(args.model, args.out)
     q = r["ood_quantiles"]
-    print(f"wrote {r['out']} (sha256 {r['sha256']}): ood_score = min(tail of D, tail of the state's distance to "
-          f"{r['ood_calibration']['centres']} training states); as served on training pairs q01 {q['q01']:.4g} "
-          f"(the threshold), q50 {q['q50']:.4g}")
+    state = f"the tail of the state's distance to {r['ood_calibration']['centres']} training states"
+    terms = f"min(the tail of D, {state})" if r["ood_calibration"]["pair_score"] else f"{state} (no D)"
+    print(f"wrote {r['out']} (sha256 {r['sha256']}): ood_score = {terms}; as served on training pairs "
+          f"q01 {q['q01']:.4g} (the threshold), q50 {q['q50']:.4g}")
     print(json.dumps(r))
     return 0
 
