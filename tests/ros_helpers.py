@@ -104,6 +104,7 @@ class Probe:
         self.node = rclpy.create_node(f"probe_{uuid.uuid4().hex[:8]}")
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         prefix = f"/{namespace}/" if namespace else ""
+        self.namespace = namespace
         self.obs_pub = self.node.create_publisher(JointState if joint_state else Float64MultiArray,
                                                   prefix + "observation", qos)
         self.actions: list[np.ndarray] = []
@@ -112,9 +113,16 @@ class Probe:
         self.statuses: list[DiagnosticStatus] = []
         self.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: self.statuses.extend(m.status), 10)
 
-    def connect(self, node: NodeProcess, timeout: float = 30.0) -> None:
+    def connect(self, node: NodeProcess, timeout: float = 30.0, served: bool = False) -> None:
+        """Wait until the node's topics and ours are matched. Our side seeing the node's action publisher
+        does not mean the node's side has matched our subscription yet (each side discovers the other on
+        its own), and an action sent before that is lost: with `served`, also wait for the node's
+        diagnostics to count us among its action subscribers (a configured node)."""
         assert wait_for_peer(self.node, self.obs_pub, self.action_sub, timeout), \
             f"the policy node did not appear on DDS within {timeout} s:\n{node.log()}"
+        if served:
+            self.status_where(lambda v: v.get("robot", "") == self.namespace
+                              and int(v.get("action_subscribers", "0")) >= 1, timeout)
 
     def send(self, msg) -> None:
         if not isinstance(msg, JointState):

@@ -30,7 +30,7 @@ def fleet(ros, node_env, node_models, tmp_path):
         probes = {name: Probe(namespace=name) for name in ROBOTS}
         started.append((node, probes))
         for probe in probes.values():
-            probe.connect(node)
+            probe.connect(node, served=True)  # the first batch goes to all three at once: none may miss it
         return node, probes
 
     yield _start
