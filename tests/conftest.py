@@ -64,7 +64,8 @@ SLOW_FIXTURES = {"trained", "small_run", "hopper_model", "cheetah_model", "maze"
 RAY_MODULES = {"test_sweep"}
 SLOW_TESTS = {"test_the_shipped_policy_never_reaches_its_own_bounds_in_10_closed_loop_episodes",
               "test_the_cli_refuses_a_model_with_another_sha256",
-              "test_an_antmaze_model_trains_exports_and_runs_through_the_node_and_the_bridge"}
+              "test_an_antmaze_model_trains_exports_and_runs_through_the_node_and_the_bridge",
+              "test_a_model_without_d_serves_the_state_tail_alone"}
 
 
 def pytest_collection_modifyitems(items):

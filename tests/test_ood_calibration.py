@@ -12,7 +12,7 @@ import pytest
 from export import contract as C
 from export.ood_calibration import NODE_PREFIX, PAIR_SCORE, StateDistance, Tail, fit_calibration, served_feeds
 from export.onnx_export import ExportError, calibrate_ood_score, model_training_data, read_model
-from tests.helpers import run_cli
+from tests.helpers import SMALL, run_cli
 
 
 def test_a_tail_is_one_half_at_the_median_and_one_percent_at_the_one_percent_point():
@@ -114,3 +114,18 @@ def test_the_threshold_flags_about_one_percent_of_training_pairs_as_served(hoppe
     # other noise than the calibration's (the tiny dataset has fewer pairs than the calibration takes)
     fresh = np.concatenate([session.run([C.OOD_SCORE], f)[0] for f in served_feeds(meta, t, 4, 256, seed=9)])
     assert 0.0 < np.mean(fresh < threshold) < 0.05
+
+
+def test_a_model_without_d_serves_the_state_tail_alone(datasets_root, monkeypatch, tmp_path):
+    run_cli("train", "--dataset", "test/hopper/random-v0", "--algo", "dql", "--steps", "10", "--run-dir",
+            str(tmp_path / "run"), "--eval-every", "0", *SMALL, "--set", "checkpoint_every=10", env_root=datasets_root)
+    model = tmp_path / "dql.onnx"
+    run_cli("export", str(tmp_path / "run" / "checkpoint.pt"), "--out", str(model), "--candidates", "2",
+            env_root=datasets_root)
+    meta, t = _data(model, datasets_root, monkeypatch)
+    assert json.loads(meta[C.META_OOD_CALIBRATION])["pair_score"] is None  # D's place holds a constant 1
+    feeds = served_feeds(meta, t, 1, 32, seed=5)[0]
+    distance, held_out = StateDistance.fit(t.observations)
+    tail = Tail.through(float(np.median(held_out)), float(np.quantile(held_out, 0.99)), sign=-1.0)
+    ood = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"]).run([C.OOD_SCORE], feeds)[0]
+    np.testing.assert_allclose(ood, tail(distance(feeds[C.OBSERVATION])), rtol=1e-4, atol=1e-7)
