@@ -132,9 +132,9 @@ def _calibrate_ood(args: argparse.Namespace) -> int:
 
     r = calibrate_ood_score(args.model, args.out)
     q = r["ood_quantiles"]
-    state = f"the tail of the state's distance to {r['ood_calibration']['centres']} training states"
-    terms = f"min(the tail of D, {state})" if r["ood_calibration"]["pair_score"] else f"{state} (no D)"
-    print(f"wrote {r['out']} (sha256 {r['sha256']}): ood_score = {terms}; as served on training pairs "
+    terms = "D's, the state's and the step's" if r["ood_calibration"]["pair_score"] else "the state's and the step's (no D)"
+    print(f"wrote {r['out']} (sha256 {r['sha256']}): ood_score = the smallest tail of {terms}, the distances to the "
+          f"nearest of {r['ood_calibration']['centres']} training samples; as served on training pairs "
           f"q01 {q['q01']:.4g} (the threshold), q50 {q['q50']:.4g}")
     print(json.dumps(r))
     return 0

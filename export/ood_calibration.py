@@ -1,27 +1,30 @@
-"""The served OOD score: the discriminator's pair score and a state term, each as a tail probability.
+"""The served OOD score: the discriminator's pair score and two distances, each as a tail probability.
 
 The discriminator D scores a (previous state, previous action, state, action) pair. Trained to tell the
 data's pairs from the policy's own, it has no reason to score a state the data never visits as
 unlikely: on random-action roll-outs of HalfCheetah it ranked such states *above* the policy's own
-(AUROC 0.20, reports/dmgdp-vs-dql/notes.md). So the served score also asks whether the state itself
-lies where the training states lie, and puts both questions on one scale, the share of training
-pairs (fed as served: the policy's action in the last slot) that look less like the data:
+(AUROC 0.20, reports/dmgdp-vs-dql/notes.md). So the served score also asks whether the state, and
+the step from the previous observation to it, lie where the data's do, and puts every answer on one
+scale, the share of training pairs (fed as served: the policy's action in the last slot) that look
+less like the data:
 
-    z(s)     = (s - mu) / sigma                    the data's per-dimension standardisation
-    m(s)     = min_j ||z(s) - c_j||^2              squared distance to the nearest of M training states
-                                                   (a random subset; its quantiles on other states)
-    t_m(s)   = min(1, 0.5 exp(-(m(s) - m50) / b_m)),   b_m = (m99 - m50) / ln 50
-    t_D(x)   = min(1, 0.5 exp((D(x) - D50) / b_D)),     b_D = (D50 - D01) / ln 50
-    ood_score = min(t_D(pair), t_m(s))             (t_m alone for a model without D)
+    z(x)      = (x - mu) / sigma                    per-dimension standardisation (of states, of steps)
+    m(x)      = min_j ||z(x) - c_j||^2              squared distance to the nearest of M data samples c_j
+                                                    (a random subset; the tail is fitted on others)
+    t_m(x)    = min(1, 0.5 exp(-(m(x) - m50) / b)),  b = (m99 - m50) / ln 50
+    t_D(pair) = min(1, 0.5 exp((D - D50) / b_D)),     b_D = (D50 - D01) / ln 50
+    ood_score = min(t_D(pair), t_m(s), t_m(s - s_prev))     (no t_D for a model without D)
 
-Each t is an exponential tail through the data's median (0.5) and its 1 % point (0.01), so either
-term alone can flag a case: shuffled pairs through D, noisy or never-visited states through m. A
+Each t is an exponential tail through the data's median (0.5) and its 1 % point (0.01), so any term
+alone can flag a case: a pair D finds unlike the data's, a state the data never visited (noise, a
+robot pushed elsewhere), a step the data never took (a shuffled, dropped or glitched stream). A
 nearest-neighbour distance rather than one ellipsoid, because a gait's states lie on a cycle and an
-ellipsoid around it holds states the data never had (reports/ood-calibration). The threshold
-(`dmgdp.ood_threshold`) is the 1 % quantile of the final score over training pairs as served.
+ellipsoid around it holds states the data never had (README, "Export"). The threshold
+(`dmgdp.ood_threshold`) is the 1 % quantile of the final score over training pairs as served. On a
+stream's first step the runtime pairs the observation with itself: its step term is not meaningful.
 
-The term is a graph transform fitted on the raw observations, so it applies to a fresh export and to
-a model exported without it (`dmgdp calibrate-ood`).
+The terms are a graph transform fitted on the raw observations, so they apply to a fresh export and
+to a model exported without them (`dmgdp calibrate-ood`).
 """
 
 from __future__ import annotations
@@ -87,36 +90,59 @@ class StateDistance:
                            + (self.centres ** 2).sum(axis=1)).min(axis=1), 0.0)
 
 
+# the views of a step whose distance to the data's is a term: the state itself, and its change since
+# the previous observation (a shuffled, dropped or glitched stream changes by more than the data ever did)
+VIEWS = {"state": lambda obs, prev: obs, "step": lambda obs, prev: obs - prev}
+
+
+@dataclass(frozen=True)
+class DistanceTerm:
+    view: str  # a key of VIEWS
+    distance: StateDistance
+    tail: Tail
+
+    @classmethod
+    def fit(cls, view: str, samples: np.ndarray) -> DistanceTerm:
+        distance, held_out = StateDistance.fit(samples)
+        median = float(np.median(held_out))
+        tail = Tail.through(median, float(np.quantile(held_out, 0.99)), sign=-1.0)
+        return cls(view, distance, tail or Tail(median, 1e-6, -1.0))  # all samples alike: only they pass
+
+    def __call__(self, observations: np.ndarray, prev_observations: np.ndarray) -> np.ndarray:
+        return self.tail(self.distance(VIEWS[self.view](np.asarray(observations, np.float64),
+                                                        np.asarray(prev_observations, np.float64))))
+
+
 @dataclass(frozen=True)
 class OodCalibration:
-    distance: StateDistance
-    state_tail: Tail
+    terms: tuple[DistanceTerm, ...]
     pair_tail: Tail | None  # None: the pair score is constant (no D)
 
-    def score(self, pair_scores: np.ndarray, observations: np.ndarray) -> np.ndarray:
-        """The served ood_score from the former one (D) and the observation, in numpy."""
-        t = self.state_tail(self.distance(observations))
-        return t if self.pair_tail is None else np.minimum(self.pair_tail(pair_scores), t)
+    def score(self, pair_scores: np.ndarray, observations: np.ndarray, prev_observations: np.ndarray) -> np.ndarray:
+        """The served ood_score from the former one (D) and the observations, in numpy."""
+        tails = [term(observations, prev_observations) for term in self.terms]
+        if self.pair_tail is not None:
+            tails.append(self.pair_tail(pair_scores))
+        return np.minimum.reduce(tails)
 
     def describe(self) -> str:
         """The metadata value (JSON): how the score was made; the centres live in the graph."""
         tail = lambda t: None if t is None else {"median": t.median, "scale": t.scale}  # noqa: E731
-        return json.dumps({"centres": len(self.distance.centres), "state_distance": tail(self.state_tail),
-                           "pair_score": tail(self.pair_tail), "tail_at_q01": TAIL_AT_Q01})
+        return json.dumps({"centres": len(self.terms[0].distance.centres), "tail_at_q01": TAIL_AT_Q01, "pair_score": tail(self.pair_tail),
+                           **{f"{t.view}_distance": tail(t.tail) for t in self.terms}})
 
 
 def fit_calibration(model_bytes: bytes, meta: dict[str, str], transitions) -> OodCalibration:
-    """Fit both tails on the training data: m's on held-out states, D's on training pairs as served."""
-    distance, held_out = StateDistance.fit(transitions.observations)
-    state_tail = Tail.through(float(np.median(held_out)), float(np.quantile(held_out, 0.99)), sign=-1.0)
-    state_tail = state_tail or Tail(float(np.median(held_out)), 1e-6, -1.0)  # all states alike: only they pass
+    """Fit the tails on the training data: the distances' on held-out states and steps, D's on training
+    pairs as served."""
+    steps = transitions.next_observations[transitions.has_next] - transitions.observations[transitions.has_next]
+    terms = (DistanceTerm.fit("state", transitions.observations), DistanceTerm.fit("step", steps))
     pairs = served_scores(model_bytes, meta, transitions)
-    pair_tail = Tail.through(float(np.median(pairs)), float(np.quantile(pairs, 0.01)), sign=1.0)
-    return OodCalibration(distance, state_tail, pair_tail)
+    return OodCalibration(terms, Tail.through(float(np.median(pairs)), float(np.quantile(pairs, 0.01)), sign=1.0))
 
 
 def add_calibration(graph: onnx.GraphProto, calibration: OodCalibration) -> None:
-    """Rewire the graph so that ood_score is min(t_D(former score), t_m(observation))."""
+    """Rewire the graph so that ood_score is the smallest of the calibration's tails."""
     if any(n.name.startswith(NODE_PREFIX) for n in graph.node):
         raise ValueError("the graph's OOD score is already calibrated")
     producer = next(n for n in graph.node if C.OOD_SCORE in n.output)
@@ -138,18 +164,21 @@ def add_calibration(graph: onnx.GraphProto, calibration: OodCalibration) -> None
         exponent = node("Mul", node("Sub", x, const(f"{name}_median", t.median)), const(f"{name}_rate", t.sign / t.scale))
         return node("Min", node("Mul", node("Exp", exponent), const(f"{name}_half", 0.5)), const(f"{name}_one", 1.0))
 
-    d = calibration.distance
-    z = node("Mul", node("Sub", C.OBSERVATION, const("mean", d.mean)), const("inv_std", 1.0 / d.std))
     axis = const("axis", np.array([1], np.int64))
-    z_sq = node("ReduceSum", node("Mul", z, z), axis, keepdims=1)  # [B, 1]
-    cross = node("MatMul", z, const("centres_t_x_neg2", -2.0 * d.centres.T))  # [B, M]
-    m = node("ReduceMin", node("Add", node("Add", cross, z_sq), const("centres_sq", (d.centres ** 2).sum(axis=1))),
-             axis, keepdims=0)  # [B]
-    state = tail(m, calibration.state_tail, "state")
-    if calibration.pair_tail is None:
-        node("Identity", state, out=C.OOD_SCORE)
-    else:
-        node("Min", tail(PAIR_SCORE, calibration.pair_tail, "pair"), state, out=C.OOD_SCORE)
+
+    def nearest(x: str, d: StateDistance, name: str) -> str:  # [B]: min_j ||z(x) - c_j||^2
+        z = node("Mul", node("Sub", x, const(f"{name}_mean", d.mean)), const(f"{name}_inv_std", 1.0 / d.std))
+        z_sq = node("ReduceSum", node("Mul", z, z), axis, keepdims=1)  # [B, 1]
+        cross = node("MatMul", z, const(f"{name}_centres_t_x_neg2", -2.0 * d.centres.T))  # [B, M]
+        centres_sq = const(f"{name}_centres_sq", (d.centres ** 2).sum(axis=1))
+        return node("ReduceMin", node("Add", node("Add", cross, z_sq), centres_sq), axis, keepdims=0)
+
+    views = {"state": lambda: C.OBSERVATION, "step": lambda: node("Sub", C.OBSERVATION, C.PREV_OBSERVATION)}
+    tails = [tail(nearest(views[term.view](), term.distance, term.view), term.tail, term.view)
+             for term in calibration.terms]
+    if calibration.pair_tail is not None:
+        tails.append(tail(PAIR_SCORE, calibration.pair_tail, "pair"))
+    node("Min", *tails, out=C.OOD_SCORE)
 
 
 def served_feeds(meta: dict[str, str], transitions, batches: int, rows: int, seed: int) -> list[dict]:

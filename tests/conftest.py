@@ -65,7 +65,7 @@ RAY_MODULES = {"test_sweep"}
 SLOW_TESTS = {"test_the_shipped_policy_never_reaches_its_own_bounds_in_10_closed_loop_episodes",
               "test_the_cli_refuses_a_model_with_another_sha256",
               "test_an_antmaze_model_trains_exports_and_runs_through_the_node_and_the_bridge",
-              "test_a_model_without_d_serves_the_state_tail_alone"}
+              "test_a_model_without_d_serves_the_distance_tails_alone"}
 
 
 def pytest_collection_modifyitems(items):

@@ -1,5 +1,5 @@
-"""The calibrated OOD score: the tails and the distance by hand, the graph against numpy, export with
-and without it, calibrating an older model, and the threshold as served."""
+"""The calibrated OOD score: the tails and the distance by hand, the graph against numpy (each term
+flagging its own case), export with and without it, calibrating an older model, the threshold as served."""
 
 import json
 import math
@@ -10,7 +10,8 @@ import onnxruntime as ort
 import pytest
 
 from export import contract as C
-from export.ood_calibration import NODE_PREFIX, PAIR_SCORE, StateDistance, Tail, fit_calibration, served_feeds
+from export.ood_calibration import (NODE_PREFIX, PAIR_SCORE, DistanceTerm, StateDistance, Tail, fit_calibration,
+                                    served_feeds)
 from export.onnx_export import ExportError, calibrate_ood_score, model_training_data, read_model
 from tests.helpers import SMALL, run_cli
 
@@ -67,20 +68,27 @@ def plain_model(hopper_model, datasets_root, tmp_path_factory):
     return plain
 
 
-def test_the_graph_serves_the_smaller_tail_of_d_and_of_the_state(hopper_model, plain_model, datasets_root, monkeypatch):
+def test_the_graph_serves_the_smallest_tail_of_d_of_the_state_and_of_the_step(
+        hopper_model, plain_model, datasets_root, monkeypatch):
     meta, t = _data(hopper_model, datasets_root, monkeypatch)
     described = json.loads(meta[C.META_OOD_CALIBRATION])
     assert described["centres"] == min(4096, len(t.observations) // 2) and described["pair_score"] is not None
     calibration = fit_calibration(onnx.load(str(plain_model)).SerializeToString(), meta, t)  # as the export fitted it
-    assert calibration.state_tail.median == pytest.approx(described["state_distance"]["median"])
+    assert [term.view for term in calibration.terms] == ["state", "step"]
+    assert calibration.terms[0].tail.median == pytest.approx(described["state_distance"]["median"])
+    assert calibration.terms[1].tail.median == pytest.approx(described["step_distance"]["median"])
     feeds = served_feeds(meta, t, 1, 64, seed=3)[0]
-    far = feeds[C.OBSERVATION].copy()
-    far[:8] += 10 * t.observations.std(axis=0)  # eight rows far from every training state
-    feeds = {**feeds, C.OBSERVATION: far}
+    obs, prev = feeds[C.OBSERVATION].copy(), feeds[C.PREV_OBSERVATION].copy()
+    spread = t.observations.std(axis=0)
+    obs[:8] += 10 * spread  # eight states far from every training state (and so a step far from the data's)
+    prev[8:16] = obs[8:16] + 10 * spread  # eight known states reached by a step the data never took
+    feeds = {**feeds, C.OBSERVATION: obs, C.PREV_OBSERVATION: prev}
     _, _, ood, pair = _with_pair_output(hopper_model).run(None, feeds)
-    np.testing.assert_allclose(ood, calibration.score(pair, far), rtol=1e-4, atol=1e-7)
-    assert (ood[:8] < 1e-6).all()
-    assert np.median(ood[8:]) > 0.1  # the data's own steps: spread over (0, 1), not flagged
+    np.testing.assert_allclose(ood, calibration.score(pair, obs, prev), rtol=1e-4, atol=1e-7)
+    assert (ood[:16] < 1e-6).all()
+    state, step = (term(obs[8:16], prev[8:16]) for term in calibration.terms)
+    assert (state > 1e-3).all() and (step < 1e-6).all()  # flagged by the step term alone
+    assert np.median(ood[16:]) > 0.1  # the data's own steps: spread over (0, 1), not flagged
 
 
 def test_without_the_calibration_the_score_is_d_and_calibrating_later_gives_the_export(
@@ -116,7 +124,7 @@ def test_the_threshold_flags_about_one_percent_of_training_pairs_as_served(hoppe
     assert 0.0 < np.mean(fresh < threshold) < 0.05
 
 
-def test_a_model_without_d_serves_the_state_tail_alone(datasets_root, monkeypatch, tmp_path):
+def test_a_model_without_d_serves_the_distance_tails_alone(datasets_root, monkeypatch, tmp_path):
     run_cli("train", "--dataset", "test/hopper/random-v0", "--algo", "dql", "--steps", "10", "--run-dir",
             str(tmp_path / "run"), "--eval-every", "0", *SMALL, "--set", "checkpoint_every=10", env_root=datasets_root)
     model = tmp_path / "dql.onnx"
@@ -125,7 +133,9 @@ def test_a_model_without_d_serves_the_state_tail_alone(datasets_root, monkeypatc
     meta, t = _data(model, datasets_root, monkeypatch)
     assert json.loads(meta[C.META_OOD_CALIBRATION])["pair_score"] is None  # D's place holds a constant 1
     feeds = served_feeds(meta, t, 1, 32, seed=5)[0]
-    distance, held_out = StateDistance.fit(t.observations)
-    tail = Tail.through(float(np.median(held_out)), float(np.quantile(held_out, 0.99)), sign=-1.0)
+    has_next = t.has_next
+    state = DistanceTerm.fit("state", t.observations)
+    step = DistanceTerm.fit("step", t.next_observations[has_next] - t.observations[has_next])
     ood = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"]).run([C.OOD_SCORE], feeds)[0]
-    np.testing.assert_allclose(ood, tail(distance(feeds[C.OBSERVATION])), rtol=1e-4, atol=1e-7)
+    obs, prev = feeds[C.OBSERVATION], feeds[C.PREV_OBSERVATION]
+    np.testing.assert_allclose(ood, np.minimum(state(obs, prev), step(obs, prev)), rtol=1e-4, atol=1e-7)
