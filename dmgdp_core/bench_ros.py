@@ -31,13 +31,24 @@ from .processes import loopback_ros_env, stop_process
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
 
 
-def echo_main() -> int:
+def echo_main(executor: str = "single_threaded") -> int:
+    """The echo node, spun by rclpy's SingleThreadedExecutor or its experimental C++ EventsExecutor.
+    The policy node cannot use the latter: it has no guard conditions ("Guard conditions not
+    supported") and does not run coroutine callbacks (it passes the coroutine of an async service
+    to send_response, a TypeError), and the node's ~/load_model is a coroutine that answers once the
+    worker thread's load is done, so that serving never waits for a load."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.experimental import EventsExecutor
+
     rclpy.init()
     node = rclpy.create_node("echo_node")
     pub = node.create_publisher(Float64MultiArray, "action", QOS)
     node.create_subscription(Float64MultiArray, "observation", lambda msg: pub.publish(msg), QOS)
+    spinner = {"single_threaded": SingleThreadedExecutor, "events": EventsExecutor}[executor]()
+    spinner.add_node(node)
     try:
-        rclpy.spin(node)
+        while rclpy.ok():  # spin_once, not spin: the EventsExecutor's spin() does not return on SIGINT
+            spinner.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -153,7 +164,8 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
     driver = _Driver()
     result = {"model": str(model), "requests": count}
     try:
-        for name, command in (("echo", [sys.executable, "-m", "dmgdp_core.bench_ros", "echo"]), ("rtt", node_cmd)):
+        echo = [sys.executable, "-m", "dmgdp_core.bench_ros", "echo"]
+        for name, command in (("echo", echo), ("echo_events", echo + ["events"]), ("rtt", node_cmd)):
             proc = _start(command, env)
             try:
                 driver.wait_for_peer()
@@ -191,6 +203,8 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
 def print_bench_ros(r: dict) -> None:
     print(f"event-mode round trip over DDS ({r['requests']} requests, reliable, depth 1):")
     print(f"  echo node    p50 {r['echo_p50_us']:8.0f} us   p99 {r['echo_p99_us']:8.0f} us")
+    print(f"  echo node    p50 {r['echo_events_p50_us']:8.0f} us   p99 {r['echo_events_p99_us']:8.0f} us   "
+          "(rclpy's EventsExecutor)")
     print(f"  policy node  p50 {r['rtt_p50_us']:8.0f} us   p99 {r['rtt_p99_us']:8.0f} us   "
           f"({r['rtt_over_echo_p50']:.2f}x / {r['rtt_over_echo_p99']:.2f}x the echo)")
     print(f"  of which inference in the node: p50 {r['node_inference_p50_us']:.0f} us (its diagnostics)")
@@ -202,5 +216,5 @@ def print_bench_ros(r: dict) -> None:
     print(json.dumps(r))
 
 
-if __name__ == "__main__" and sys.argv[1:] == ["echo"]:
-    raise SystemExit(echo_main())
+if __name__ == "__main__" and sys.argv[1:2] == ["echo"]:
+    raise SystemExit(echo_main(*sys.argv[2:3]))
