@@ -128,8 +128,8 @@ class OodCalibration:
     def describe(self) -> str:
         """The metadata value (JSON): how the score was made; the centres live in the graph."""
         tail = lambda t: None if t is None else {"median": t.median, "scale": t.scale}  # noqa: E731
-        return json.dumps({"centres": len(self.terms[0].distance.centres), "tail_at_q01": TAIL_AT_Q01, "pair_score": tail(self.pair_tail),
-                           **{f"{t.view}_distance": tail(t.tail) for t in self.terms}})
+        return json.dumps({"centres": len(self.terms[0].distance.centres), "tail_at_q01": TAIL_AT_Q01,
+                           "pair_score": tail(self.pair_tail), **{f"{t.view}_distance": tail(t.tail) for t in self.terms}})
 
 
 def fit_calibration(model_bytes: bytes, meta: dict[str, str], transitions) -> OodCalibration:

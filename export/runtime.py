@@ -55,7 +55,9 @@ def action_scale(action_low, action_high) -> tuple[np.ndarray, np.ndarray]:
 class PolicyOutput:
     action: np.ndarray  # [act_dim] (or [B, act_dim] for batched input), environment units
     q_value: np.ndarray | float
-    ood_score: np.ndarray | float  # in [0, 1], near 0 unlike the training data (export/ood_calibration.py); below `ood_threshold`: rarer than 1 % of training pairs
+    # in [0, 1], near 0 unlike the training data (export/ood_calibration.py); below `ood_threshold`:
+    # rarer than 1 % of training pairs
+    ood_score: np.ndarray | float
 
 
 class PolicyRuntime:
