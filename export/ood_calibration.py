@@ -189,6 +189,9 @@ def served_feeds(meta: dict[str, str], transitions, batches: int, rows: int, see
     center, half = action_scale(json.loads(meta[C.META_ACTION_LOW]), json.loads(meta[C.META_ACTION_HIGH]))
     rng = np.random.default_rng(seed)
     pairs = np.flatnonzero(transitions.has_next)
+    if len(pairs) == 0:
+        raise ValueError("the training data has no (state, next state) pair to feed")
+    batches = min(batches, len(pairs))
     rows = min(rows, len(pairs) // batches)
     idx = rng.choice(pairs, batches * rows, replace=False).reshape(batches, rows)
     f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)  # noqa: E731
