@@ -37,8 +37,9 @@ def test_an_int8_model_keeps_the_contract_and_says_its_precision_and_source(int8
     assert report["passed"] and report["episodes"] == 2 and report["measure"] == "normalized_score_mean"
     # the twin critics (4 layers each) stay fp32: their error would move the choice among the candidates
     assert report["fp32_products"] == 8 and sum(n.op_type == "Gemm" for n in proto.graph.node) == 8
-    # so does the OOD score's distance to the training states: squared distances outgrow one uint8 scale
-    assert [n.op_type for n in proto.graph.node if n.name.startswith(NODE_PREFIX) and "MatMul" in n.op_type] == ["MatMul"]
+    # so do the OOD score's distances (the state's and the step's): squared distances outgrow one uint8 scale
+    products = [n.op_type for n in proto.graph.node if n.name.startswith(NODE_PREFIX) and "MatMul" in n.op_type]
+    assert products == ["MatMul", "MatMul"]
     # in action units, at most the action range (2 here): a candidate switch moves the action that far
     assert 0 < report["mean_abs_action_diff"] <= report["max_abs_action_diff"] <= 2.0 + 1e-6
 

@@ -25,6 +25,7 @@ import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
@@ -288,7 +289,18 @@ class BridgeNode(Node):
                       "steps": steps, "steps_per_s": steps / wall if wall > 0 else 0.0,
                       "rtt_p50_us": float(np.percentile(rtts, 50)), "rtt_p99_us": float(np.percentile(rtts, 99)),
                       "rejected": self.rejected, "missed": sum(e["missed"] for e in episodes)})
+        self._flush_transitions()
         return failure is None
+
+    def _flush_transitions(self) -> None:
+        """Before the process (and its writer's history) goes: every transition acknowledged by the
+        recorder. Matching is discovered on each side on its own, and a short run can end before the
+        recorder's side has matched this writer (a 28-step run under load lost all its transitions)."""
+        if self.transition_pub is None:
+            return
+        if not self.transition_pub.wait_for_all_acked(Duration(seconds=self.p["discovery_timeout_s"])):
+            self.get_logger().warning(f"not every transition on {self.p['transition_topic']} was acknowledged "
+                                      f"within {self.p['discovery_timeout_s']} s: the recording may miss some")
 
     def _report(self, summary: dict) -> None:
         line = json.dumps(summary)
