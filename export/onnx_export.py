@@ -275,7 +275,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int =
     onnx.helper.set_model_props(model, meta)
     onnx.checker.check_model(model)
     data = model.SerializeToString()
-    report = {"out": str(out), "nodes": len(graph.node), "candidates": candidates}
+    report = {"out": str(out), "nodes": len(model.graph.node), "candidates": candidates}
     if verify:
         report["max_abs_action_diff"] = verify_model(data, agent, normalizer, info, candidates, verify_samples)
         if not report["max_abs_action_diff"] <= tolerance:
