@@ -347,8 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="K sampled actions, argmax over min-Q in the graph (the same default as eval)")
     p.add_argument("--verify", action="store_true", help="compare with torch first (max |diff| <= 1e-5)")
     p.add_argument("--no-ood-calibration", dest="calibrate_ood", action="store_false",
-                   help="serve D itself as the OOD score, without the state distance and the tails "
-                        "(export/ood_calibration.py)")
+                   help="serve D itself as the OOD score, without the state's and the step's distances "
+                        "and the tails (export/ood_calibration.py)")
     p.add_argument("--action-joint-names", metavar="J1,J2,..",
                    help="the robot joint each action commands, in action order (default: the simulator's "
                         "actuated joints); a node that names its joints must name these")
@@ -371,9 +371,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model")
     p.set_defaults(func=_stamp_bounds)
 
-    p = sub.add_parser("calibrate-ood", help="calibrate the OOD score of a model exported without it: D and "
-                       "the state's distance to the training states as tail probabilities (export/ood_calibration.py), "
-                       "and its threshold; its dataset must match the sha256 in its metadata")
+    p = sub.add_parser("calibrate-ood", help="calibrate the OOD score of a model exported without it: D, the "
+                       "state's and the step's distances to the training data as tail probabilities "
+                       "(export/ood_calibration.py), and its threshold; its dataset must match the sha256 in its "
+                       "metadata")
     p.add_argument("model")
     p.add_argument("--out", help="write here instead of replacing the model (atomically)")
     p.set_defaults(func=_calibrate_ood)
