@@ -308,6 +308,16 @@ def model_training_data(path: Path, meta: dict[str, str]):
     return transitions
 
 
+def _rewrite_model(proto: onnx.ModelProto, meta: dict[str, str], out: str | Path) -> str:
+    """Replace the model's metadata with `meta`, check it and write it atomically; its sha256."""
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, meta)
+    onnx.checker.check_model(proto)
+    data = proto.SerializeToString()
+    atomic_write(out, lambda f: f.write(data))
+    return hashlib.sha256(data).hexdigest()
+
+
 def stamp_observation_bounds(model: str | Path) -> dict:
     """Write the observation bounds of the model's own training data into an exported model's metadata
     (atomically), for models exported before the bounds existed. The dataset named in the metadata
@@ -317,11 +327,8 @@ def stamp_observation_bounds(model: str | Path) -> dict:
     transitions = model_training_data(path, meta)
     meta[C.META_OBS_BOUNDS] = json.dumps(observation_bounds(transitions.observations))
     meta.pop("dmgdp.checkpoint_path", None)
-    del proto.metadata_props[:]
-    onnx.helper.set_model_props(proto, meta)
-    data = proto.SerializeToString()
-    atomic_write(path, lambda f: f.write(data))
-    return {"model": str(path), "sha256": hashlib.sha256(data).hexdigest(), **json.loads(meta[C.META_OBS_BOUNDS])}
+    sha256 = _rewrite_model(proto, meta, path)
+    return {"model": str(path), "sha256": sha256, **json.loads(meta[C.META_OBS_BOUNDS])}
 
 
 def calibrate_ood_score(model: str | Path, out: str | Path | None = None) -> dict:
@@ -332,12 +339,8 @@ def calibrate_ood_score(model: str | Path, out: str | Path | None = None) -> dic
     if C.META_OOD_CALIBRATION in meta:
         raise ExportError(f"model {path}'s OOD score is already calibrated ({meta[C.META_OOD_CALIBRATION]})")
     meta.update(calibrate(proto, meta, model_training_data(path, meta)))
-    del proto.metadata_props[:]
-    onnx.helper.set_model_props(proto, meta)
-    onnx.checker.check_model(proto)
-    data = proto.SerializeToString()
-    atomic_write(out or path, lambda f: f.write(data))
-    return {"model": str(path), "out": str(out or path), "sha256": hashlib.sha256(data).hexdigest(),
+    sha256 = _rewrite_model(proto, meta, out or path)
+    return {"model": str(path), "out": str(out or path), "sha256": sha256,
             "ood_calibration": json.loads(meta[C.META_OOD_CALIBRATION]),
             "ood_quantiles": json.loads(meta[C.META_OOD_QUANTILES])}
 

@@ -139,3 +139,21 @@ def test_a_model_without_d_serves_the_distance_tails_alone(datasets_root, monkey
     ood = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"]).run([C.OOD_SCORE], feeds)[0]
     obs, prev = feeds[C.OBSERVATION], feeds[C.PREV_OBSERVATION]
     np.testing.assert_allclose(ood, np.minimum(state(obs, prev), step(obs, prev)), rtol=1e-4, atol=1e-7)
+
+
+def test_stamp_bounds_writes_the_training_datas_bounds_into_an_older_model(
+        plain_model, datasets_root, monkeypatch, tmp_path):
+    meta, t = _data(plain_model, datasets_root, monkeypatch)
+    proto = onnx.load(str(plain_model))
+    older = {k: v for k, v in meta.items() if k != C.META_OBS_BOUNDS}
+    older["dmgdp.checkpoint_path"] = "/home/someone/run/checkpoint.pt"  # a stale key of older exports
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, older)
+    model = tmp_path / "older.onnx"
+    onnx.save(proto, str(model))
+
+    out = run_cli("stamp-bounds", str(model), env_root=datasets_root).stdout
+    _, stamped = read_model(model)
+    assert json.loads(stamped[C.META_OBS_BOUNDS]) == json.loads(meta[C.META_OBS_BOUNDS])
+    assert "dmgdp.checkpoint_path" not in stamped
+    assert json.loads(out.splitlines()[-1])["low"] == json.loads(meta[C.META_OBS_BOUNDS])["low"]
