@@ -7,7 +7,7 @@ a new observation if its previous one has been answered; a tick that finds it st
 exact). The robots' ticks are staggered evenly over the period, as unsynchronised robots are. The
 figures: per-robot round trip p50 / p99, the late fraction, actions per second, the serving
 processes' resident memory, and the highest total rate each set-up sustains (per-robot rates
-doubled from R while fewer than 0.1 % of the ticks are late).
+doubled from R while fewer than 0.1 % of the ticks are late, or halved from R until they are).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from .processes import loopback_ros_env, stop_process
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATE_LIMIT = 0.001  # "holds the load": fewer late ticks than this fraction
 MAX_RATE_HZ = 1600.0  # per robot: the ramp stops here
+MIN_RATE_HZ = 1.0  # per robot: below this, a set-up that holds nothing reports 0
 
 
 class _Fleet:
@@ -97,28 +98,44 @@ def _measure(fleet: _Fleet, procs: list[subprocess.Popen], robots: int, rate_hz:
     fleet.wait_for_peers()
     result = fleet.run(rate_hz, seconds)
     result["rss_mb"] = _rss_mb(procs)
-    rate, sustained = rate_hz, rate_hz * robots if result["late_fraction"] < LATE_LIMIT else 0.0
-    while sustained and rate * 2 <= MAX_RATE_HZ:
-        rate *= 2
-        if fleet.run(rate, min(seconds, 2.0))["late_fraction"] >= LATE_LIMIT:
-            break
-        sustained = rate * robots
-    result["max_rate_hz"] = sustained
+    result["max_rate_hz"] = robots * _highest_rate(fleet, rate_hz, result["late_fraction"] < LATE_LIMIT,
+                                                   min(seconds, 2.0))
     return result
 
 
-def bench_fleet(model: str | Path, robots: int, rate_hz: float, seconds: float = 5.0) -> dict:
+def _highest_rate(fleet: _Fleet, rate_hz: float, holds: bool, seconds: float) -> float:
+    """The highest per-robot rate on the doubling ladder through `rate_hz` that the set-up holds: up from
+    it while it holds, down from it (to MIN_RATE_HZ, else 0) when it does not."""
+    def holds_at(rate: float) -> bool:
+        return fleet.run(rate, seconds)["late_fraction"] < LATE_LIMIT
+
+    rate = rate_hz
+    if holds:
+        while rate * 2 <= MAX_RATE_HZ and holds_at(rate * 2):
+            rate *= 2
+        return rate
+    while rate / 2 >= MIN_RATE_HZ:
+        rate /= 2
+        if holds_at(rate):
+            return rate
+    return 0.0
+
+
+def bench_fleet(model: str | Path, robots: int, rate_hz: float, seconds: float = 5.0, fleet_threads: int = 1) -> dict:
+    """The fleet node runs onnxruntime on `fleet_threads` intra-op threads (its batches are where a second
+    core helps); each single-robot node on one, as N of them already share the cores."""
     env = loopback_ros_env()
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     names = [f"r{i}" for i in range(robots)]
     observation = PolicyRuntime(model).reference_observation().astype(np.float64)
     node = [str(Path(sys.executable).parent / "policy_node"), "--ros-args", "-p", f"model_path:={model}",
             "-p", "observation_timeout_s:=3600.0"]
-    setups = {"fleet": [node + ["-p", f"robots:=[{','.join(names)}]"]],
+    setups = {"fleet": [node + ["-p", f"robots:=[{','.join(names)}]", "-p", f"threads:={fleet_threads}"]],
               "single": [node + ["-r", f"__ns:=/{n}"] for n in names]}
     rclpy.init()
     fleet = _Fleet(names, observation)
-    result = {"model": str(model), "robots": robots, "rate_hz": rate_hz, "seconds": seconds}
+    result = {"model": str(model), "robots": robots, "rate_hz": rate_hz, "seconds": seconds,
+              "fleet_threads": fleet_threads}
     try:
         for setup, commands in setups.items():
             procs = [subprocess.Popen(c, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -141,7 +158,7 @@ def print_bench_fleet(r: dict) -> None:
     import json
 
     print(f"{r['robots']} robots at {r['rate_hz']:g} Hz each ({r['seconds']:g} s, ticks staggered), "
-          "one fleet node vs one node per robot:")
+          f"one fleet node ({r['fleet_threads']} onnxruntime thread(s)) vs one node per robot:")
     for setup in ("fleet", "single"):
         print(f"  {setup:6}  round trip p50 {r[f'{setup}_rtt_p50_us']:7.0f} us  p99 {r[f'{setup}_rtt_p99_us']:7.0f} us  "
               f"late {100 * r[f'{setup}_late_fraction']:6.2f} %  {r[f'{setup}_actions_per_s']:6.0f} actions/s  "

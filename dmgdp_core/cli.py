@@ -199,7 +199,7 @@ def _bench_ros(args: argparse.Namespace) -> int:
     if args.robots:
         from .bench_fleet import bench_fleet, print_bench_fleet
 
-        print_bench_fleet(bench_fleet(args.model, args.robots, args.rate_hz, args.seconds))
+        print_bench_fleet(bench_fleet(args.model, args.robots, args.rate_hz, args.seconds, args.fleet_threads))
         return 0
     from .bench_ros import bench_ros, print_bench_ros
 
@@ -494,6 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robots", type=int, help="instead: one fleet node serving N robots vs N single-robot nodes")
     p.add_argument("--rate-hz", type=float, default=50.0, help="--robots: each robot's observation rate")
     p.add_argument("--seconds", type=float, default=5.0, help="--robots: how long each set-up runs at --rate-hz")
+    p.add_argument("--fleet-threads", type=int, default=1, help="--robots: the fleet node's onnxruntime threads")
     p.set_defaults(func=_bench_ros)
     p = bsub.add_parser("closed-loop", help="lockstep steps/s over topics vs in-process; realtime missed steps")
     p.add_argument("--model", required=True)

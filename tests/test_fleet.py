@@ -122,3 +122,24 @@ def test_bench_ros_compares_a_fleet_node_with_single_robot_nodes(ros, node_model
             assert np.isfinite(result[f"{setup}_{key}"]), (setup, key, result)
         assert result[f"{setup}_actions_per_s"] > 0 and result[f"{setup}_rss_mb"] > 10
     assert result["single_rss_mb"] > result["fleet_rss_mb"]  # two processes against one
+
+
+class _CapacityOf:
+    """A set-up that holds any per-robot rate up to `capacity_hz`: what _highest_rate searches."""
+
+    def __init__(self, capacity_hz: float):
+        self.capacity_hz, self.tried = capacity_hz, []
+
+    def run(self, rate_hz: float, seconds: float) -> dict:
+        self.tried.append(rate_hz)
+        return {"late_fraction": 0.0 if rate_hz <= self.capacity_hz else 0.2}
+
+
+def test_the_highest_rate_is_searched_up_from_a_rate_that_holds_and_down_from_one_that_does_not():
+    from dmgdp_core.bench_fleet import _highest_rate
+
+    up = _CapacityOf(450.0)
+    assert _highest_rate(up, 50.0, holds=True, seconds=1.0) == 400.0 and up.tried == [100.0, 200.0, 400.0, 800.0]
+    down = _CapacityOf(15.0)
+    assert _highest_rate(down, 50.0, holds=False, seconds=1.0) == 12.5 and down.tried == [25.0, 12.5]
+    assert _highest_rate(_CapacityOf(0.1), 50.0, holds=False, seconds=1.0) == 0.0
