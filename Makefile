@@ -38,12 +38,17 @@ demo: $(STAMP)
 toy: $(STAMP)
 	$(VENV)/bin/dmgdp toy --out-dir runs/toy
 
+# Two pytest-xdist workers, a test file each at a time (its fixtures built once): most tests wait on
+# processes and DDS, so two share the 2 cores well. Each worker has its own DDS domains (tests/ros_helpers.py).
+TEST_WORKERS ?= 2
+XDIST := -n $(TEST_WORKERS) --dist loadfile
+
 test: $(STAMP)
-	$(VENV)/bin/pytest tests
+	$(VENV)/bin/pytest tests $(XDIST)
 
 # The inner loop: no DDS, no Ray, nothing slow (markers in tests/conftest.py).
 test-fast: $(STAMP)
-	$(VENV)/bin/pytest tests -m "not ros and not ray and not slow" -q
+	$(VENV)/bin/pytest tests -m "not ros and not ray and not slow" -q $(XDIST)
 
 bench: $(STAMP)
 	$(VENV)/bin/dmgdp bench train-step --algo dmgdp --obs-dim 17 --act-dim 6 --batch 256 --actor-update both

@@ -24,12 +24,28 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from dmgdp_core.dds import wait_for_peer
-from dmgdp_core.processes import loopback_ros_env, stop_process
+from dmgdp_core.processes import DOMAIN_ENV, stop_process
 
 BIN = Path(sys.executable).parent
-# Every test session gets a DDS domain of its own (10..99, below the closed loop's 100..199), on
-# loopback only: no DDS traffic leaves this machine.
-ROS_ENV = {k: loopback_ros_env(base=10, span=90)[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}
+DOMAIN_BLOCK = 20  # DDS domains per test process: the probe's, the CLI's, and the tests that pin their own
+
+
+def dds_domain(offset: int) -> str:
+    """A DDS domain of this test process's own block: pytest-xdist workers of one run take consecutive
+    blocks (never the same), a lone pytest a block by its pid, so that concurrent runs rarely meet."""
+    assert 0 <= offset < DOMAIN_BLOCK
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    index = int(worker[2:]) if worker.startswith("gw") else 0
+    blocks = (230 - 10) // DOMAIN_BLOCK  # domains 10..229 (232 is the highest the default ports allow)
+    block = (index + (int(run, 16) if run else os.getpid())) % blocks
+    return str(10 + DOMAIN_BLOCK * block + offset)
+
+
+# The probe's domain, on loopback only: no DDS traffic leaves this machine. Every `dmgdp` the tests
+# start (closed loop, benchmarks) serves on the next domain unless the test pins another.
+ROS_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": dds_domain(0)}
+os.environ.setdefault(DOMAIN_ENV, dds_domain(1))
 
 
 def ros_environment(extra: dict | None = None) -> dict:

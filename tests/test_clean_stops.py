@@ -16,7 +16,7 @@ rclpy = pytest.importorskip("rclpy")
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from tests.helpers import ROOT  # noqa: E402
-from tests.ros_helpers import NodeProcess, params, ros_environment, spin_until  # noqa: E402
+from tests.ros_helpers import NodeProcess, dds_domain, params, ros_environment, spin_until  # noqa: E402
 
 NODES_PER_ROUND, ROUNDS, RATE_HZ = 4, 5, 200.0
 
@@ -74,7 +74,7 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 def test_closed_loop_stopped_or_killed_leaves_no_node_behind(hopper_model, datasets_root, tmp_path, sig):
-    env = ros_environment({"MINARI_DATASETS_PATH": str(datasets_root), "DMGDP_ROS_DOMAIN_ID": str(150 + sig)})
+    env = ros_environment({"MINARI_DATASETS_PATH": str(datasets_root), "DMGDP_ROS_DOMAIN_ID": dds_domain(2 + (sig == signal.SIGKILL))})
     proc = subprocess.Popen([sys.executable, "-m", "dmgdp_core.cli", "closed-loop", "--model", str(hopper_model),
                              "--episodes", "1000", "--mode", "lockstep", "--log-dir", str(tmp_path)],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -22,7 +22,7 @@ from dmgdp_core.data import DatasetInfo  # noqa: E402
 from dmgdp_core.train import Trainer  # noqa: E402
 from export.onnx_export import export_checkpoint  # noqa: E402
 from tests.helpers import ROOT, run_cli  # noqa: E402
-from tests.ros_helpers import ROS_ENV, NodeProcess, params, ros_environment, spin_until  # noqa: E402
+from tests.ros_helpers import ROS_ENV, NodeProcess, dds_domain, params, ros_environment, spin_until  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +127,7 @@ def _pids_with(text: str) -> list[int]:
 
 def test_a_killed_policy_node_fails_the_run_clearly_and_leaves_no_orphans(cheetah_model, tmp_path):
     log_dir = tmp_path / "logs"
-    env = ros_environment({"DMGDP_ROS_DOMAIN_ID": str(int(ROS_ENV["ROS_DOMAIN_ID"]) + 100)})
+    env = ros_environment({"DMGDP_ROS_DOMAIN_ID": dds_domain(4)})
     cli = subprocess.Popen([sys.executable, "-m", "dmgdp_core.cli", "closed-loop", "--model", str(cheetah_model),
                             "--episodes", "20", "--action-timeout", "1.0", "--log-dir", str(log_dir)],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.ros_helpers import ros_environment, torch_blocker
+from tests.ros_helpers import dds_domain, ros_environment, torch_blocker
 
 DMGDP_SCRIPT = str(Path(sys.executable).parent / "dmgdp")
 
@@ -19,7 +19,7 @@ DMGDP_SCRIPT = str(Path(sys.executable).parent / "dmgdp")
 def no_torch(tmp_path, datasets_root):
     blocker = torch_blocker(tmp_path / "no_torch")
     env = ros_environment({"PYTHONPATH": str(blocker), "MINARI_DATASETS_PATH": str(datasets_root)})
-    env["DMGDP_ROS_DOMAIN_ID"] = str(170 + int(env["ROS_DOMAIN_ID"]) % 20)
+    env["DMGDP_ROS_DOMAIN_ID"] = dds_domain(5)
 
     def run(*args, timeout=300, serving=True):
         proc = subprocess.run([DMGDP_SCRIPT, *args], capture_output=True, text=True, env=env, cwd=tmp_path,
