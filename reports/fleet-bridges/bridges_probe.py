@@ -45,10 +45,13 @@ def one_process(robots: int) -> dict:
 import json, time, numpy as np, rclpy, gymnasium as gym
 from std_msgs.msg import Float64MultiArray
 import sim_bridge.bridge_node
-from reports.fleet_bridges_rss import rss
+def rss():
+    for line in open('/proc/self/status'):
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1]) / 1024.0
 imports = rss()
 envs = [gym.make({ENV_ID!r})]
-for e in envs: e.reset(seed=0)
+envs[0].reset(seed=0)
 one = rss()
 envs += [gym.make({ENV_ID!r}) for _ in range({robots} - 1)]
 for i, e in enumerate(envs): e.reset(seed=i)
@@ -60,13 +63,8 @@ for _ in range(200):
 step_us = (time.perf_counter() - t) / (200 * len(envs)) * 1e6
 print(json.dumps({{"imports_mb": imports, "one_env_mb": one, "n_envs_mb": n, "env_step_us": step_us}}))
 """
-    helper = "def rss():\n    for l in open('/proc/self/status'):\n        if l.startswith('VmRSS:'):\n" \
-             "            return int(l.split()[1]) / 1024.0\n"
-    with tempfile.TemporaryDirectory() as tmp:
-        (Path(tmp) / "reports").mkdir()
-        (Path(tmp) / "reports" / "fleet_bridges_rss.py").write_text(helper)
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                             env=dict(os.environ, PYTHONPATH=tmp, OMP_NUM_THREADS="1"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"))
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
