@@ -58,6 +58,7 @@ bench: $(STAMP)
 	$(VENV)/bin/dmgdp bench inference --model $(MODEL) --model runs/bench/int8.onnx
 	$(VENV)/bin/dmgdp bench inference --model $(MODEL) --profile
 	$(VENV)/bin/dmgdp bench ros --model $(MODEL)
+	$(VENV)/bin/dmgdp bench ros --model $(MODEL) --robots 8 --rate-hz 50
 	$(VENV)/bin/dmgdp bench closed-loop --model $(MODEL) --env HalfCheetah-v5 --realtime-episodes 3 --rate-hz 125
 
 clean:
