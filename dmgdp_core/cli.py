@@ -272,6 +272,8 @@ def _sweep(args: argparse.Namespace) -> int:
 
     config = SweepConfig.load(args.config)
     out = args.out or f"runs/sweeps/{config.name}"
+    if args.status:
+        return _sweep_status(config, out)
     print(f"sweep {config.name}: {len(config.trials())} trials into {out}"
           + (" one after another, without Ray" if args.sequential else f" on {args.address}" if args.address
              else " on a local Ray"))
@@ -284,6 +286,21 @@ def _sweep(args: argparse.Namespace) -> int:
     print(f"{result['trials']} trials, {result['failed']} failed; report: dmgdp report {out}")
     print(json.dumps(result))
     return 0 if result["failed"] == 0 else 1
+
+
+def _sweep_status(config, out: str) -> int:
+    from .sweep import sweep_status
+
+    rows = sweep_status(config, out)
+    for r in rows:
+        pace = f"{r['steps_per_s']:5.1f} steps/s" if r["steps_per_s"] is not None else " " * 13
+        eta = f"  {r['eta_s'] / 60:5.1f} min left" if r["eta_s"] is not None else ""
+        score = f"  score {r['score']:5.1f} at {r['eval_step']}" if r["score"] is not None else ""
+        print(f"{r['trial']:60} {r['state']:8} {r['step']:>7}/{r['steps']}  {pace}{eta}{score}")
+    counts = {s: sum(r["state"] == s for r in rows) for s in ("done", "training", "stopped", "waiting")}
+    print(", ".join(f"{n} {s}" for s, n in counts.items()) + f" of {len(rows)} trials in {out}")
+    print(json.dumps({"sweep_dir": out, **counts, "trials": rows}))
+    return 0
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -439,6 +456,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue a sweep whose driver was stopped or killed")
     p.add_argument("--sequential", action="store_true",
                    help="run the trials one after another in this process, without Ray (finished ones are skipped)")
+    p.add_argument("--status", action="store_true",
+                   help="instead: each trial's state (done, training, stopped, waiting), step, pace, time left and "
+                        "last evaluation, read from the sweep folder while workers train")
     p.add_argument("--sweep-dir", "--out", dest="out", action=_renamed("--out"),
                    help="sweep folder (default: runs/sweeps/NAME)")
     p.set_defaults(func=_sweep)

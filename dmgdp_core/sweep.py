@@ -242,12 +242,59 @@ def _run_sequential(config: SweepConfig, sweep_dir: str | os.PathLike) -> dict:
                 continue  # another worker trains it
             if finished(point):
                 continue  # another worker finished it between the first look and the claim
+            print(f"{trial_name(point)}: training (dmgdp sweep ... --status shows its progress)", flush=True)
             try:
-                train_trial(point, str(sweep_dir), config.steps, config.set)
+                final = train_trial(point, str(sweep_dir), config.steps, config.set)
+                print(f"{trial_name(point)}: done at step {final['step']}, score "
+                      f"{final.get('normalized_score_mean', float('nan')):.1f}", flush=True)
             except Exception as exc:  # one failed trial does not stop the others; the count says it failed
                 failed.append(f"{trial_name(point)}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
     return {"sweep_dir": str(sweep_dir), "trials": len(config.trials()), "failed": len(failed), "errors": failed,
             "restored": False}
+
+
+def _last_row(path: Path) -> dict[str, str] | None:
+    """The last row of a run's CSV (metrics.csv, eval.csv) as a dict, or None."""
+    lines = _read_lines(str(path))
+    if len(lines) < 2:
+        return None
+    return dict(zip(lines[0].split(","), lines[-1].split(",")))
+
+
+def _locked(lock: Path) -> bool:
+    """Whether a worker holds this trial's claim (the lock of _run_sequential)."""
+    if not lock.exists():
+        return False
+    with open(lock) as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(f, fcntl.LOCK_UN)
+        return False
+
+
+def sweep_status(config: SweepConfig, sweep_dir: str | os.PathLike) -> list[dict[str, Any]]:
+    """Each trial's state, read from its folder while workers train: done, training (a sequential
+    worker holds its claim), stopped (started, no worker), or waiting; its last logged step, that
+    window's steps/s, the time left at that pace, and its last evaluation."""
+    runs = Path(sweep_dir) / "runs"
+    rows = []
+    for point in config.trials():
+        name = trial_name(point)
+        folder = runs / name
+        metrics, evals = _last_row(folder / "metrics.csv"), _last_row(folder / "eval.csv")
+        result = json.loads((folder / "result.json").read_text()) if (folder / "result.json").exists() else {}
+        step = int(float(metrics["step"])) if metrics else 0
+        rate = float(metrics["charts/steps_per_s"]) if metrics and metrics.get("charts/steps_per_s") else None
+        state = ("done" if result.get("done") else "training" if _locked(runs / f"{name}.lock")
+                 else "stopped" if metrics else "waiting")
+        rows.append({"trial": name, "state": state, "step": step, "steps": config.steps, "steps_per_s": rate,
+                     "eta_s": (config.steps - step) / rate if state == "training" and rate else None,
+                     "eval_step": int(float(evals["step"])) if evals else None,
+                     "score": float(evals["eval/normalized_score"]) if evals and evals.get("eval/normalized_score")
+                     else None})
+    return rows
 
 
 def _run_tuner(config: SweepConfig, sweep_dir: str | os.PathLike, address: str | None, resume: bool) -> dict:

@@ -137,6 +137,11 @@ def test_sequential_workers_pass_by_a_trial_another_worker_has_claimed(datasets_
         run_cli("sweep", str(config), "--sweep-dir", str(out), "--sequential", env_root=datasets_root)
         assert not (out / "runs" / claimed).exists()
         assert json.loads((out / "runs" / "test-hopper-random-v0__bc__seed0" / "result.json").read_text())["done"]
+        status = json.loads(run_cli("sweep", str(config), "--sweep-dir", str(out), "--status").stdout.splitlines()[-1])
+        states = {t["trial"]: (t["state"], t["step"]) for t in status["trials"]}
+        assert states == {claimed: ("training", 0), "test-hopper-random-v0__bc__seed0": ("done", TINY["steps"])}
+    status = json.loads(run_cli("sweep", str(config), "--sweep-dir", str(out), "--status").stdout.splitlines()[-1])
+    assert {t["trial"]: t["state"] for t in status["trials"]}[claimed] == "waiting" and status["waiting"] == 1
     run_cli("sweep", str(config), "--sweep-dir", str(out), "--sequential", env_root=datasets_root)
     assert json.loads((out / "runs" / claimed / "result.json").read_text())["done"]
 
