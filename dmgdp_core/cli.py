@@ -212,7 +212,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
 
     result = run_closed_loop(args.model, args.env, args.episodes, args.mode, args.seed, args.max_episode_steps,
                              args.action_timeout, args.log_dir, args.rate_hz, args.record, args.expect_sha256,
-                             args.record_bag, args.robots)
+                             args.record_bag, args.robots, args.bridges)
     summary = result.summary()
     print_summary(summary)
     print(json.dumps(summary))
@@ -436,7 +436,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action=_JsonAlias)
     p.add_argument("--expect-sha256", help="refuse the model unless the file has this sha256 (the node's model_sha256)")
     p.add_argument("--robots", type=int, default=1,
-                   help="one policy node serving N bridges as a fleet (robot i: /robot<i>, seed + i)")
+                   help="one policy node serving N simulated robots as a fleet (robot i: /robot<i>, seed + i)")
+    p.add_argument("--bridges", choices=["one", "per-robot"], default="one",
+                   help="--robots: one bridge process stepping every robot (default), or a process per robot")
     p.add_argument("--record-bag", metavar="DIR",
                    help="record a rosbag2 (MCAP) of observations, actions, the bridge's transitions, /clock and "
                         "the node's policy_info into DIR (for dmgdp bag2minari)")

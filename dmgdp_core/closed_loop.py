@@ -34,6 +34,9 @@ BAG_TOPICS = {"/observation": "std_msgs/msg/Float64MultiArray", "/action": "std_
               "/policy_node/policy_info": "diagnostic_msgs/msg/DiagnosticArray"}
 
 
+BRIDGE_LAYOUTS = ("one", "per-robot")  # bridge processes of a fleet closed loop
+
+
 class ClosedLoopError(RuntimeError):
     """A process died, an episode failed, or the run was interrupted."""
 
@@ -67,10 +70,11 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                     seed: int = 0, max_episode_steps: int | None = None, action_timeout_s: float = 5.0,
                     log_dir: str | Path | None = None, rate_hz: float | None = None, record: str | Path | None = None,
                     expect_sha256: str | None = None, record_bag: str | Path | None = None, robots: int = 1,
-                    echo=print) -> ClosedLoopResult | FleetResult:
-    """One policy node and `robots` bridges. With several, the node serves them as a fleet (robot i
-    under /robot<i>, its noise seeded seed + i, its episodes reset with seed + i + k): robot i's returns
-    then equal those of a single-robot run with seed + i."""
+                    bridges: str = "one", echo=print) -> ClosedLoopResult | FleetResult:
+    """One policy node and `robots` simulated robots. With several, the node serves them as a fleet
+    (robot i under /robot<i>, its noise seeded seed + i, its episodes reset with seed + i + k): robot i's
+    returns then equal those of a single-robot run with seed + i. `bridges`: "one" bridge process steps
+    every robot's environment, or "per-robot" starts a bridge process each (reports/fleet-bridges)."""
     runtime = PolicyRuntime(model, expect_sha256=expect_sha256)  # refuses a bad model before any process starts
     env_id = env_id or runtime.env_id
     if not env_id:
@@ -79,10 +83,18 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
         raise ValueError(f"--robots must be >= 1, got {robots}")
     if record_bag and robots > 1:
         raise ValueError("--record-bag records a single robot's run; leave --robots at 1")
+    if bridges not in BRIDGE_LAYOUTS:
+        raise ValueError(f"--bridges must be one of {BRIDGE_LAYOUTS}, got {bridges!r}")
     log_dir = Path(log_dir or tempfile.mkdtemp(prefix="dmgdp-closed-loop-"))
     log_dir.mkdir(parents=True, exist_ok=True)
     names = [f"robot{i}" for i in range(robots)] if robots > 1 else [""]
-    summary_paths = [log_dir / (f"episodes_{name}.jsonl" if name else "episodes.jsonl") for name in names]
+    # per bridge process: the robots it steps and its summary file
+    if bridges == "one" or robots == 1:
+        processes = [names]
+        summary_paths = [log_dir / "episodes.jsonl"]
+    else:
+        processes = [[name] for name in names]
+        summary_paths = [log_dir / f"episodes_{name}.jsonl" for name in names]
     for path in summary_paths:
         path.unlink(missing_ok=True)
     env = loopback_ros_env()
@@ -99,18 +111,23 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     if expect_sha256:  # the node checks the file itself too: it is what a robot would run
         node_cmd += ["-p", f"model_sha256:={expect_sha256}"]
 
-    def bridge_cmd(i: int, name: str) -> list[str]:
+    def bridge_cmd(i: int, robot_names: list[str]) -> list[str]:
+        first = names.index(robot_names[0])  # robot j is seeded seed + j, in whichever process
         command = [str(BIN / "sim_bridge"), "--ros-args", "-p", f"env_id:={env_id}", "-p", f"mode:={mode}",
-                   "-p", f"episodes:={episodes}", "-p", f"seed:={seed + i}",
+                   "-p", f"episodes:={episodes}", "-p", f"seed:={seed + first}",
                    "-p", f"max_episode_steps:={max_episode_steps or runtime.max_episode_steps or 0}",
                    "-p", f"summary_path:={summary_paths[i]}", "-p", f"action_timeout_s:={action_timeout_s}",
                    "-p", f"ref_scores:=[{','.join(str(float(v)) for v in ref)}]",
-                   # a new episode for the node too
-                   "-p", f"policy_reset_service:=/policy_node/{name + '/' if name else ''}reset",
                    # only one /clock: the bridges' sim times differ
                    "-p", f"publish_clock:={'true' if i == 0 else 'false'}", *goal_topic]
-        if name:
-            command += ["-r", f"__ns:=/{name}", "-r", f"__node:=sim_bridge_{name}"]
+        if len(robot_names) > 1:  # one process, several robots
+            command += ["-p", f"robots:=[{','.join(robot_names)}]",
+                        "-p", "policy_reset_service:=/policy_node/{robot}/reset"]
+        else:  # a new episode for the node too
+            name = robot_names[0]
+            command += ["-p", f"policy_reset_service:=/policy_node/{name + '/' if name else ''}reset"]
+            if name:
+                command += ["-r", f"__ns:=/{name}", "-r", f"__node:=sim_bridge_{name}"]
         if rate_hz is not None:  # else the bridge steps at the environment's control rate
             command += ["-p", f"realtime_rate_hz:={float(rate_hz)}"]
         if record and i == 0:  # rcl cannot parse an empty `-p name:=`
@@ -136,20 +153,27 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     with ExitStack() as logs:
         node_log = logs.enter_context(open(log_dir / "policy_node.log", "w"))
         node = start_child(node_cmd, env=env, stdout=node_log, stderr=subprocess.STDOUT)
-        bridges = []
+        children = []
         try:
-            for i, name in enumerate(names):
-                bridge_log = logs.enter_context(open(log_dir / f"sim_bridge{'_' + name if name else ''}.log", "w"))
-                bridges.append(start_child(bridge_cmd(i, name), env=env, stdout=bridge_log, stderr=subprocess.STDOUT))
-            problems += _supervise(node, bridges, summary_paths, names, echo)
+            for i, robot_names in enumerate(processes):
+                own = robot_names[0] if len(processes) > 1 else ""
+                bridge_log = logs.enter_context(open(log_dir / f"sim_bridge{'_' + own if own else ''}.log", "w"))
+                children.append(start_child(bridge_cmd(i, robot_names), env=env, stdout=bridge_log,
+                                            stderr=subprocess.STDOUT))
+            problems += _supervise(node, children, summary_paths, echo)
         except KeyboardInterrupt:
             problems.append("interrupted")
         finally:
-            for bridge in bridges:
+            for bridge in children:
                 stop_process(bridge)
             stop_process(node)
             signal.signal(signal.SIGTERM, previous)
-    results = [_result(path, name) for path, name in zip(summary_paths, names)]
+    records = {name: [] for name in names}  # each robot's summary records, from whichever bridge stepped it
+    for path, robot_names in zip(summary_paths, processes):
+        for line in path.read_text().splitlines() if path.exists() else []:
+            record = json.loads(line)
+            records[record.get("robot", robot_names[0])].append(record)
+    results = [_result(records[name], name) for name in names]
     if recorder is not None:
         problems += _close_bag(recorder, results[0].run.get("steps", 0), echo)
     if robots == 1:
@@ -158,8 +182,8 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     return FleetResult(names, results, problems)
 
 
-def _result(summary_path: Path, name: str) -> ClosedLoopResult:
-    records = [json.loads(line) for line in summary_path.read_text().splitlines()] if summary_path.exists() else []
+def _result(records: list[dict], name: str) -> ClosedLoopResult:
+    """One robot's result from its summary records (the bridge writes a "robot" key where it steps several)."""
     episodes_done = [r for r in records if r["type"] == "episode"]
     run = next((r for r in records if r["type"] == "run"), {})
     who = f"{name}: " if name else ""
@@ -199,21 +223,20 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def _supervise(node: subprocess.Popen, bridges: list[subprocess.Popen], summary_paths: list[Path],
-               names: list[str], echo) -> list[str]:
+def _supervise(node: subprocess.Popen, bridges: list[subprocess.Popen], summary_paths: list[Path], echo) -> list[str]:
     """Wait for the bridges to finish; a policy node that dies first is a failure of the run."""
     reported = [0] * len(bridges)
 
     def echo_new():
         for i, path in enumerate(summary_paths):
-            reported[i] = _echo_new_episodes(path, reported[i], echo, names[i])
+            reported[i] = _echo_new_episodes(path, reported[i], echo)
 
     while True:
         echo_new()
         if all(bridge.poll() is not None for bridge in bridges):
             echo_new()
-            return [f"sim_bridge{' ' + name if name else ''} exited with code {bridge.returncode}"
-                    for bridge, name in zip(bridges, names) if bridge.returncode != 0]
+            return [f"sim_bridge{' ' + path.stem.removeprefix('episodes_') if len(bridges) > 1 else ''} exited with "
+                    f"code {bridge.returncode}" for bridge, path in zip(bridges, summary_paths) if bridge.returncode != 0]
         if node.poll() is not None:
             # give the bridges their action timeout to record the failed episode, then stop them
             problems = [f"policy_node died (exit code {node.returncode})"]
@@ -227,12 +250,13 @@ def _supervise(node: subprocess.Popen, bridges: list[subprocess.Popen], summary_
         time.sleep(0.1)
 
 
-def _echo_new_episodes(path: Path, reported: int, echo, name: str = "") -> int:
+def _echo_new_episodes(path: Path, reported: int, echo) -> int:
     if not path.exists():
         return reported
     lines = path.read_text().splitlines()
     for line in lines[reported:]:
         record = json.loads(line)
+        name = record.get("robot", path.stem.removeprefix("episodes").removeprefix("_"))
         if record["type"] == "episode":
             score = record["normalized_score"]
             echo(f"  {name + ' ' if name else ''}episode {record['episode']}: return {record['return']:.1f}, length {record['length']}"

@@ -43,9 +43,10 @@ def dds_domain(offset: int) -> str:
 
 
 # The probe's domain, on loopback only: no DDS traffic leaves this machine. Every `dmgdp` the tests
-# start (closed loop, benchmarks) serves on the next domain unless the test pins another.
+# start (closed loop, benchmarks) serves on the next domain unless the test pins another. Set, not
+# defaulted: xdist's workers inherit the environment of the controller, which imports this module too.
 ROS_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": dds_domain(0)}
-os.environ.setdefault(DOMAIN_ENV, dds_domain(1))
+os.environ[DOMAIN_ENV] = dds_domain(1)
 
 
 def ros_environment(extra: dict | None = None) -> dict:

@@ -160,10 +160,14 @@ def test_a_killed_policy_node_fails_the_run_clearly_and_leaves_no_orphans(cheeta
     assert not _pids_with(f"model_path:={cheetah_model}")
 
 
-def test_a_fleet_closed_loop_gives_each_robot_the_returns_of_its_own_single_robot_run(hopper_model, tmp_path):
-    proc, summary = closed_loop(hopper_model, "--episodes", "2", "--seed", "7", "--robots", "2", log_dir=tmp_path)
+@pytest.mark.parametrize("bridges", ["one", "per-robot"])
+def test_a_fleet_closed_loop_gives_each_robot_the_returns_of_its_own_single_robot_run(hopper_model, tmp_path, bridges):
+    proc, summary = closed_loop(hopper_model, "--episodes", "2", "--seed", "7", "--robots", "2", "--bridges", bridges,
+                                log_dir=tmp_path)
     assert proc.returncode == 0 and summary["ok"], proc.stdout + proc.stderr
     assert [r["robot"] for r in summary["robots"]] == ["robot0", "robot1"]
+    bridge_logs = sorted(p.name for p in tmp_path.glob("sim_bridge*.log"))
+    assert bridge_logs == (["sim_bridge.log"] if bridges == "one" else ["sim_bridge_robot0.log", "sim_bridge_robot1.log"])
     for i, robot in enumerate(summary["robots"]):
         alone = json.loads(run_cli("eval", str(hopper_model), "--episodes", "2", "--seed", str(7 + i)).stdout
                            .strip().splitlines()[-1])

@@ -3,8 +3,10 @@ process stepping N environments? This probe measures what differs between the tw
 
 1. one process holding N environments: resident memory after the bridge's imports, after one env and
    after N, and the time of one env.step (what one process would do N of per lockstep tick);
-2. the shipped way: `dmgdp closed-loop --robots N` on the shipped model, the bridges' resident memory
-   (polled from /proc while it runs), their CPU time, the run's wall time and steps per second.
+2. `dmgdp closed-loop --robots N` on the shipped model with each layout (`--bridges per-robot`: a
+   process per robot; `--bridges one`: one process stepping every robot): the bridges' resident memory
+   (polled from /proc while it runs), their CPU time and the run's wall time, at two lengths, whose
+   difference is the cost per robot-step without the start-up.
 
     python reports/fleet-bridges/bridges_probe.py [--robots 8] [--steps 200]
 
@@ -81,13 +83,14 @@ def bridge_pids() -> list[int]:
     return pids
 
 
-def n_processes(robots: int, steps: int) -> dict:
-    """`dmgdp closed-loop --robots N`, its bridges' peak summed RSS and CPU time polled from /proc."""
+def closed_loop(robots: int, steps: int, bridges: str) -> dict:
+    """`dmgdp closed-loop --robots N --bridges B`, its bridges' peak summed RSS and CPU time polled from /proc."""
     dmgdp = str(Path(sys.executable).parent / "dmgdp")
     with tempfile.TemporaryDirectory() as logs:
         start = time.perf_counter()
         proc = subprocess.Popen([dmgdp, "closed-loop", "--model", str(MODEL), "--robots", str(robots),
-                                 "--episodes", "1", "--max-episode-steps", str(steps), "--log-dir", logs],
+                                 "--episodes", "1", "--max-episode-steps", str(steps), "--bridges", bridges,
+                                 "--log-dir", logs],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
         peak_rss, cpu = 0.0, {}
         while proc.poll() is None:
@@ -117,22 +120,22 @@ def main() -> None:
     print(f"one process: {one['imports_mb']:.0f} MB after the bridge's imports, {one['one_env_mb']:.0f} MB with one "
           f"{ENV_ID}, {one['n_envs_mb']:.0f} MB with {args.robots} ({per_env:.1f} MB per further env); "
           f"env.step {one['env_step_us']:.0f} us")
-    runs = [n_processes(args.robots, steps) for steps in (args.steps, 4 * args.steps)]
-    for n in runs:
-        print(f"{n['bridges']} bridge processes (dmgdp closed-loop --robots {args.robots}, {n['steps'] // args.robots} "
-              f"steps each): peak {n['bridges_peak_rss_mb']:.0f} MB in all ({n['bridges_peak_rss_mb'] / max(n['bridges'], 1):.0f}"
-              f" MB each), {n['bridges_cpu_s']:.1f} s of CPU, run wall {n['wall_s']:.1f} s")
-    short, long = runs
-    extra = long["steps"] - short["steps"]
-    marginal = {"cpu_us_per_step": (long["bridges_cpu_s"] - short["bridges_cpu_s"]) / extra * 1e6,
-                "wall_us_per_step": (long["wall_s"] - short["wall_s"]) / extra * 1e6,
-                "start_cpu_s": short["bridges_cpu_s"] - short["steps"] * (long["bridges_cpu_s"] - short["bridges_cpu_s"]) / extra}
-    print(f"per robot-step, from the difference of the two runs: {marginal['cpu_us_per_step']:.0f} us of bridge CPU "
-          f"(env.step {one['env_step_us']:.0f} us of it), {marginal['wall_us_per_step']:.0f} us of wall; the bridges' "
-          f"start-up: {marginal['start_cpu_s']:.1f} s of CPU in all")
-    print(json.dumps({"robots": args.robots, "one_process": one, "marginal": marginal,
-                      "n_processes": [{k: v for k, v in n.items() if k != "summary"} for n in runs]}))
-
+    result = {"robots": args.robots, "one_process_envs": one}
+    for bridges in ("per-robot", "one"):
+        runs = [closed_loop(args.robots, steps, bridges) for steps in (args.steps, 4 * args.steps)]
+        for n in runs:
+            print(f"--bridges {bridges:9}: {n['bridges']} bridge process(es), {n['steps'] // args.robots} steps per "
+                  f"robot: peak {n['bridges_peak_rss_mb']:.0f} MB, {n['bridges_cpu_s']:.1f} s of CPU, "
+                  f"run wall {n['wall_s']:.1f} s")
+        short, long = runs
+        extra = long["steps"] - short["steps"]
+        marginal = {"cpu_us_per_robot_step": (long["bridges_cpu_s"] - short["bridges_cpu_s"]) / extra * 1e6,
+                    "wall_us_per_robot_step": (long["wall_s"] - short["wall_s"]) / extra * 1e6,
+                    "peak_rss_mb": long["bridges_peak_rss_mb"]}
+        print(f"--bridges {bridges:9}: per robot-step {marginal['cpu_us_per_robot_step']:.0f} us of bridge CPU, "
+              f"{marginal['wall_us_per_robot_step']:.0f} us of the run's wall (the difference of the two runs)")
+        result[bridges] = {**marginal, "runs": [{k: v for k, v in n.items() if k != "summary"} for n in runs]}
+    print(json.dumps(result))
 
 if __name__ == "__main__":
     main()
