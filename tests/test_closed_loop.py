@@ -22,7 +22,7 @@ from dmgdp_core.data import DatasetInfo  # noqa: E402
 from dmgdp_core.train import Trainer  # noqa: E402
 from export.onnx_export import export_checkpoint  # noqa: E402
 from tests.helpers import ROOT, run_cli  # noqa: E402
-from tests.ros_helpers import ROS_ENV, NodeProcess, dds_domain, params, ros_environment, spin_until  # noqa: E402
+from tests.ros_helpers import BIN, ROS_ENV, NodeProcess, dds_domain, params, ros_environment, spin_until  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -174,3 +174,10 @@ def test_a_fleet_closed_loop_gives_each_robot_the_returns_of_its_own_single_robo
         np.testing.assert_allclose(robot["returns"], alone["returns"], rtol=1e-12, atol=1e-12)
         assert robot["lengths"] == alone["lengths"] and robot["rejected"] == 0
     assert "2 robots (robot0, robot1)" in (tmp_path / "policy_node.log").read_text()
+
+
+def test_the_bridge_refuses_robot_names_that_would_share_topics():
+    for robots in ("[a,a]", "[a/b]"):
+        proc = subprocess.run([str(BIN / "sim_bridge"), "--ros-args", "-p", f"robots:={robots}"], env=ros_environment(),
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 1 and "parameter robots must be distinct, non-empty names" in proc.stdout + proc.stderr
