@@ -374,15 +374,8 @@ class BridgeNode(Node):
         period = 1.0 / p["realtime_rate_hz"] if p["realtime_rate_hz"] > 0 else self.dt
         next_tick = 0.0
         while True:
-            for robot in list(active):  # episodes that ended: reported, then the next one or the end
-                while robot.ep is None or robot.ep.over:
-                    if robot.ep is not None:
-                        self.report(robot.end_episode())
-                    if robot.failure is not None or len(robot.episodes) == p["episodes"]:
-                        active.remove(robot)
-                        break
-                    robot.start_episode()
-                    next_tick = time.perf_counter() + period
+            if self._next_episodes(active):
+                next_tick = time.perf_counter() + period  # a new episode's first tick
             if not active:
                 break
             for robot in active:
@@ -400,6 +393,21 @@ class BridgeNode(Node):
             self.report(robot.run_summary())
             robot.flush_transitions()
         return all(robot.failure is None for robot in self.robots)
+
+    def _next_episodes(self, active: list[SimRobot]) -> bool:
+        """Each active robot whose episode ended: reported, then its next episode, or out of `active`
+        when it failed or has run them all. Whether an episode started."""
+        started = False
+        for robot in list(active):
+            while robot.ep is None or robot.ep.over:
+                if robot.ep is not None:
+                    self.report(robot.end_episode())
+                if robot.failure is not None or len(robot.episodes) == self.p["episodes"]:
+                    active.remove(robot)
+                    break
+                robot.start_episode()
+                started = True
+        return started
 
     def report(self, summary: dict) -> None:
         line = json.dumps(summary)
