@@ -160,7 +160,7 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                 bridge_log = logs.enter_context(open(log_dir / f"sim_bridge{'_' + own if own else ''}.log", "w"))
                 children.append(start_child(bridge_cmd(i, robot_names), env=env, stdout=bridge_log,
                                             stderr=subprocess.STDOUT))
-            problems += _supervise(node, children, summary_paths, echo)
+            problems += _supervise(node, children, summary_paths, processes, echo)
         except KeyboardInterrupt:
             problems.append("interrupted")
         finally:
@@ -172,7 +172,7 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     for path, robot_names in zip(summary_paths, processes):
         for line in path.read_text().splitlines() if path.exists() else []:
             record = json.loads(line)
-            records[record.get("robot", robot_names[0])].append(record)
+            records[_robot_of(record, robot_names)].append(record)
     results = [_result(records[name], name) for name in names]
     if recorder is not None:
         problems += _close_bag(recorder, results[0].run.get("steps", 0), echo)
@@ -223,20 +223,28 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def _supervise(node: subprocess.Popen, bridges: list[subprocess.Popen], summary_paths: list[Path], echo) -> list[str]:
-    """Wait for the bridges to finish; a policy node that dies first is a failure of the run."""
+def _robot_of(record: dict, robot_names: list[str]) -> str:
+    """Which robot a bridge's summary record is of: its "robot" key where the bridge steps several."""
+    return record.get("robot", robot_names[0])
+
+
+def _supervise(node: subprocess.Popen, bridges: list[subprocess.Popen], summary_paths: list[Path],
+               processes: list[list[str]], echo) -> list[str]:
+    """Wait for the bridges to finish; a policy node that dies first is a failure of the run.
+    processes[i]: the robots that bridges[i] steps, writing summary_paths[i]."""
     reported = [0] * len(bridges)
 
     def echo_new():
-        for i, path in enumerate(summary_paths):
-            reported[i] = _echo_new_episodes(path, reported[i], echo)
+        for i, (path, robot_names) in enumerate(zip(summary_paths, processes)):
+            reported[i] = _echo_new_episodes(path, reported[i], robot_names, echo)
 
     while True:
         echo_new()
         if all(bridge.poll() is not None for bridge in bridges):
             echo_new()
-            return [f"sim_bridge{' ' + path.stem.removeprefix('episodes_') if len(bridges) > 1 else ''} exited with "
-                    f"code {bridge.returncode}" for bridge, path in zip(bridges, summary_paths) if bridge.returncode != 0]
+            return [f"sim_bridge{' ' + robot_names[0] if len(robot_names) == 1 and robot_names[0] else ''} exited "
+                    f"with code {bridge.returncode}" for bridge, robot_names in zip(bridges, processes)
+                    if bridge.returncode != 0]
         if node.poll() is not None:
             # give the bridges their action timeout to record the failed episode, then stop them
             problems = [f"policy_node died (exit code {node.returncode})"]
@@ -250,13 +258,13 @@ def _supervise(node: subprocess.Popen, bridges: list[subprocess.Popen], summary_
         time.sleep(0.1)
 
 
-def _echo_new_episodes(path: Path, reported: int, echo) -> int:
+def _echo_new_episodes(path: Path, reported: int, robot_names: list[str], echo) -> int:
     if not path.exists():
         return reported
     lines = path.read_text().splitlines()
     for line in lines[reported:]:
         record = json.loads(line)
-        name = record.get("robot", path.stem.removeprefix("episodes").removeprefix("_"))
+        name = _robot_of(record, robot_names)
         if record["type"] == "episode":
             score = record["normalized_score"]
             echo(f"  {name + ' ' if name else ''}episode {record['episode']}: return {record['return']:.1f}, length {record['length']}"

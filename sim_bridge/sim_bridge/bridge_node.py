@@ -23,7 +23,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -99,7 +99,7 @@ class Episode:
     obs: Any
     action: np.ndarray  # realtime: applied until the first answer arrives
     rejected_before: int
-    started: float = field(default_factory=time.perf_counter)
+    started: float = 0.0  # set once the policy has confirmed the new episode
     total: float = 0.0
     steps: int = 0
     missed: int = 0
