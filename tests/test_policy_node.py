@@ -112,10 +112,10 @@ def test_a_re_armed_timer_node_waits_for_an_observation_newer_than_the_arming(st
     node, probe = start(model_path=node_models["k1"], mode="timer", rate_hz=40.0, observation_timeout_s=5.0,
                         on_timeout="zero")
     probe.send(OBS)
-    probe.idle(0.3)
+    probe.status_where(lambda v: v["processed"] == "1")  # acted on (a fixed wait raced a loaded machine)
     assert call_enable(probe, False).success
     probe.send(OBS * 0.5)  # comes while disarmed: never acted on
-    probe.idle(0.3)
+    probe.status_where(lambda v: v["received"] == "2")  # arrived before the re-arming
     assert call_enable(probe, True).success
     count = len(probe.actions)
     probe.idle(0.3)
