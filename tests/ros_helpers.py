@@ -164,6 +164,13 @@ class Probe:
     def idle(self, seconds: float) -> None:
         spin_until(self.node, lambda: False, seconds)
 
+    def wait_actions(self, count: int, timeout: float = 10.0) -> list[np.ndarray]:
+        """Spin until `count` actions have come in all told (a count, not a time window: a loaded
+        machine stretches the node's timer, which is the benchmark's business, not a test's)."""
+        assert spin_until(self.node, lambda: len(self.actions) >= count, timeout), \
+            f"{len(self.actions)} actions within {timeout} s, expected {count}"
+        return list(self.actions)
+
     def status_where(self, condition, timeout: float = 10.0) -> dict:
         """The values of the first diagnostics status (from now on) that satisfies `condition`."""
         self.statuses.clear()

@@ -216,8 +216,7 @@ def test_an_integer_rate_is_a_rate_and_a_pinned_model_reloads_only_with_its_hash
     pinned = PolicyRuntime(models["k1"]).sha256
     node, probe = start(model_path=models["k1"], model_sha256=pinned, mode="timer", rate_hz=5)
     probe.send(OBS)
-    probe.idle(1.0)
-    assert len(probe.actions) >= 2, node.log()
+    probe.wait_actions(2)  # 5 Hz, not 5 kHz: two commands take 0.2 s to 0.4 s
     ok, reason = load_model(probe, models["k4"])  # another file under the old pin
     assert not ok and "sha256" in reason
     ok, reason = load_model(probe, models["k7"])
@@ -243,9 +242,8 @@ def test_extreme_observations_are_dropped_or_clipped_never_served_at_full_scale(
     probe.request(OBS)
     for scale in (10.0, 1e3, 1e30):
         probe.send(np.full(7, scale))
-    probe.idle(1.0)
-    assert len(probe.actions) >= 2  # one served, then only the watchdog's safe action, repeated
-    for action in probe.actions[1:]:
+    # one served, then only the watchdog's safe action, repeated
+    for action in probe.wait_actions(2)[1:]:
         np.testing.assert_array_equal(action, [0.0, 0.0, 0.0])
     status = probe.status_where(lambda v: v["dropped_out_of_bounds"] == "3")
     assert status["processed"] == "1" and status["timeouts"] == "1"

@@ -51,11 +51,9 @@ def test_actions_equal_the_runtime_and_bad_observations_are_dropped(start, node_
 def test_watchdog_disarms_and_repeats_the_zero_action_until_enabled(start, node_models):
     node, probe = start(model_path=node_models["k1"], observation_timeout_s=0.3, on_timeout="zero")
     probe.request(OBS)
-    probe.idle(1.5)
-    safe = probe.actions[1:]
     # after 0.3 s the safe action, then again at the command rate (event mode before any input
-    # period is known: timeout / 5 = 60 ms) for the remaining 1.2 s
-    assert len(safe) >= 8, f"expected the safe action repeated, got {len(safe)}"
+    # period is known: timeout / 5 = 60 ms): 8 of them take about 0.8 s
+    safe = probe.wait_actions(1 + 8)[1:]
     for action in safe:
         np.testing.assert_array_equal(action, [0.0, 0.0, 0.0])  # zero lies inside [-2,-1,0]..[2,1,1]
     status = probe.status_where(lambda v: v["timeouts"] == "1")
@@ -82,9 +80,8 @@ def test_enable_false_disarms_at_once_and_the_safe_action_repeats(start, node_mo
     node, probe = start(model_path=node_models["k1"], observation_timeout_s=0.5, on_timeout="hold_last")
     served = probe.request(OBS)
     assert call_enable(probe, False).success
-    probe.idle(0.5)
-    held = probe.actions[1:]
-    assert len(held) >= 3 and all(np.array_equal(a, served) for a in held)  # hold_last: the served action
+    held = probe.wait_actions(1 + 3)[1:]
+    assert all(np.array_equal(a, served) for a in held)  # hold_last: the served action
     count = len(probe.actions)
     probe.send(OBS)
     probe.idle(0.3)
@@ -96,16 +93,14 @@ def test_timer_mode_acts_on_new_observations_and_repeats_the_safe_action(start, 
     node, probe = start(model_path=node_models["k1"], mode="timer", rate_hz=40.0, observation_timeout_s=0.5,
                         on_timeout="hold_last")
     probe.send(OBS)
-    probe.idle(0.4)
-    served = list(probe.actions)
-    assert len(served) >= 8, f"timer mode at 40 Hz sent only {len(served)} commands in 0.4 s"
+    served = probe.wait_actions(8)  # 0.2 s at 40 Hz
     # one observation: one inference, then the same command at every tick (not new noise each tick)
     assert all(np.array_equal(a, served[0]) for a in served)
     assert probe.status_where(lambda v: v["processed"] == "1")["received"] == "1"
-    probe.idle(1.0)  # stale: the held safe action continues at the timer's rate
-    assert len(probe.actions) >= len(served) + 20
-    assert all(np.array_equal(a, served[0]) for a in probe.actions)
     assert probe.status_where(lambda v: v["timeouts"] == "1")["armed"] == "false"
+    # stale: the held safe action continues at the timer's rate
+    held = probe.wait_actions(len(probe.actions) + 20)
+    assert all(np.array_equal(a, served[0]) for a in held)
 
 
 def test_a_re_armed_timer_node_waits_for_an_observation_newer_than_the_arming(start, node_models):
