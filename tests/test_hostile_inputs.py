@@ -242,11 +242,11 @@ def test_extreme_observations_are_dropped_or_clipped_never_served_at_full_scale(
     probe.request(OBS)
     for scale in (10.0, 1e3, 1e30):
         probe.send(np.full(7, scale))
-    # one served, then only the watchdog's safe action, repeated
-    for action in probe.wait_actions(2)[1:]:
-        np.testing.assert_array_equal(action, [0.0, 0.0, 0.0])
+    probe.wait_actions(2)
     status = probe.status_where(lambda v: v["dropped_out_of_bounds"] == "3")
     assert status["processed"] == "1" and status["timeouts"] == "1"
+    for action in probe.actions[1:]:  # one served, then only the watchdog's safe action, repeated
+        np.testing.assert_array_equal(action, [0.0, 0.0, 0.0])
 
 
 def test_clipped_observations_are_served_as_the_bound_and_flagged(start, models):
