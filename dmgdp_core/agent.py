@@ -99,17 +99,18 @@ class Agent(nn.Module):
         return self._compiled_sample(policy, state, noise)
 
     def _sample_pairs(self, b: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """pi(s), pi(s') by one chain over [s; s'] (rows are independent: the same as two chains of B)."""
-        return self._chain(torch.cat([b.obs, b.next_obs])).chunk(2)
+        """pi(s), pi(s_2) for D's two pairs (s_2: b.pair_obs, the successor s' or a neighbour) by one chain
+        over [s; s_2] (rows are independent: the same as two chains of B)."""
+        return self._chain(torch.cat([b.obs, b.pair_obs])).chunk(2)
 
     def _update_discriminator(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Eq. 18 on stacked neighbour pairs: real (s, a, s', a'), fake (s, pi(s), s', pi(s')), `disc_steps`
+        """Eq. 18 on stacked neighbour pairs: real (s, a, s_2, a_2), fake (s, pi(s), s_2, pi(s_2)), `disc_steps`
         times on this batch (a fresh gradient-penalty interpolation each time)."""
         cfg = self.config
         for _ in range(cfg.disc_steps):
-            d_real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)
-            d_fake = self.discriminator(b.obs, fake, b.next_obs, fake_next)
-            penalty = losses.gradient_penalty(self.discriminator, b.obs, b.act, b.next_obs, b.next_act, fake, fake_next)
+            d_real = self.discriminator(b.obs, b.act, b.pair_obs, b.pair_act)
+            d_fake = self.discriminator(b.obs, fake, b.pair_obs, fake_next)
+            penalty = losses.gradient_penalty(self.discriminator, b.obs, b.act, b.pair_obs, b.pair_act, fake, fake_next)
             loss = losses.wgan_discriminator_loss(d_fake, d_real, penalty, cfg.gp_weight, b.mask)
             self.disc_opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -153,7 +154,7 @@ class Agent(nn.Module):
         if cfg.actor_update == "edp":  # EDP: pi(s) is a^0 predicted from the noised data action (same pass as L_d)
             bc, fake = self.actor.bc_loss_and_estimate(b.obs, b.act)
             if spec.use_discriminator:
-                fake_next = self.actor.bc_loss_and_estimate(b.next_obs, b.next_act)[1]
+                fake_next = self.actor.bc_loss_and_estimate(b.pair_obs, b.pair_act)[1]
         else:
             if fake is None and spec.use_discriminator:
                 fake, fake_next = self._sample_pairs(b)
@@ -163,11 +164,11 @@ class Agent(nn.Module):
         weight = torch.ones_like(bc)
         score = None
         if spec.use_discriminator:
-            d_fake = self.discriminator(b.obs, fake, b.next_obs, fake_next)
+            d_fake = self.discriminator(b.obs, fake, b.pair_obs, fake_next)
             score = losses.policy_score(d_fake, cfg.score_c)  # Eq. 15
             if spec.use_confidence:
                 with torch.no_grad():
-                    d_real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)
+                    d_real = self.discriminator(b.obs, b.act, b.pair_obs, b.pair_act)
                 weight = losses.confidence_weight(d_fake, d_real, b.mask, cfg.d_min, cfg.confidence_min,
                                                   cfg.confidence_max, cfg.confidence)  # Eq. 14
         q_pi, q_scale = None, q_data
@@ -225,9 +226,9 @@ class Agent(nn.Module):
     def discriminator_auroc(self, b: Batch) -> dict[str, float]:
         """How well D tells real stacked pairs from generated ones on `b` (a fixed held-out batch):
         AUROC = P(D(real) > D(fake)), ties counted half. 0.5: D cannot tell them apart."""
-        real = self.discriminator(b.obs, b.act, b.next_obs, b.next_act)[b.mask > 0]
-        fake, fake_next = self.actor.sample(torch.cat([b.obs, b.next_obs])).chunk(2)
-        fake = self.discriminator(b.obs, fake, b.next_obs, fake_next)[b.mask > 0]
+        real = self.discriminator(b.obs, b.act, b.pair_obs, b.pair_act)[b.mask > 0]
+        fake, fake_next = self.actor.sample(torch.cat([b.obs, b.pair_obs])).chunk(2)
+        fake = self.discriminator(b.obs, fake, b.pair_obs, fake_next)[b.mask > 0]
         return {"disc/auroc_heldout": auroc(real.float().cpu().numpy(), fake.float().cpu().numpy())}
 
     def _update_targets(self) -> None:

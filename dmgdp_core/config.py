@@ -38,6 +38,7 @@ SAMPLERS = ("literal", "posterior")  # the reverse step of schedule.VPSchedule
 CONFIDENCE_FORMS = ("sample", "batch")
 Q_TERMS = ("paper", "diffusion_ql")
 ACTOR_UPDATES = ("chain", "edp")
+DISC_PAIRS = ("successor", "neighbour")  # replay.ReplayBuffer
 
 
 @dataclass
@@ -122,6 +123,12 @@ class TrainConfig:
     # (the model card). c = 2 bounds it by 1, the scale of the normalised Q term.
     score_c: float = 2.0
     disc_steps: int = 1  # D updates per iteration on the iteration's batch (WGAN-GP uses 5)
+    # The second pair of D's stacked input (Prop. 3: a neighbouring pair, ||s - s_n|| <= delta).
+    # "successor": (s', a'), the data's next step. D then judges a by inverse dynamics from (s, s') and
+    # S_D pulls pi(s) towards the logged action, a second BC (reports/disc-probe). "neighbour": the
+    # nearest data state from another episode and its action, which carry no dynamics about a, and are
+    # nearer (halfcheetah-medium, normalised: median |s - s_n| 0.90 against |s - s'| 4.65).
+    disc_pair: str = "successor"
     d_min: float = 1e-3  # D(s, a) floor in the confidence ratio's denominator
     # Eq. 14: "sample", the paper's per-sample ratio, or "batch", a ratio of batch means (public code).
     # Bounded to [0.5, 2]: a D that wins cannot switch the BC term off, one that is fooled cannot
@@ -165,6 +172,8 @@ class TrainConfig:
             raise ValueError(f"unknown actor_update {self.actor_update!r}; choose one of {ACTOR_UPDATES}")
         if self.actor_update == "edp" and self.spec.policy != "diffusion":
             raise ValueError(f"actor_update 'edp' needs a diffusion policy; {self.algo!r} has a {self.spec.policy!r} policy")
+        if self.disc_pair not in DISC_PAIRS:
+            raise ValueError(f"unknown disc_pair {self.disc_pair!r}; choose one of {DISC_PAIRS}")
         if self.confidence not in CONFIDENCE_FORMS:
             raise ValueError(f"unknown confidence {self.confidence!r}; choose one of {CONFIDENCE_FORMS}")
         self.disc_hidden = tuple(int(w) for w in self.disc_hidden)

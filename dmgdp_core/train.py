@@ -50,7 +50,8 @@ class Trainer:
         self.transitions, self.info = data if data is not None else load_dataset(config.dataset)
         self.normalizer = Normalizer.fit(self.transitions.observations)
         self.buffer = ReplayBuffer(self.transitions, self.normalizer, config.device, config.reward_scale,
-                                   config.reward_shift, holdout=min(HOLDOUT, len(self.transitions) // 10))
+                                   config.reward_shift, holdout=min(HOLDOUT, len(self.transitions) // 10),
+                                   pair=config.disc_pair if config.spec.use_discriminator else "successor")
         self.agent = Agent(config, self.info.obs_dim, self.info.act_dim).to(config.device)
         self.sampler = torch.Generator(device=config.device).manual_seed(config.seed)
         self.start_step = 0

@@ -10,7 +10,7 @@ from dmgdp_core.agent import Agent
 from dmgdp_core.bench import synthetic_transitions
 from dmgdp_core.config import ALGORITHMS, TrainConfig, parse_overrides, parse_task, task_preset
 from dmgdp_core.data import Normalizer
-from dmgdp_core.replay import ReplayBuffer
+from dmgdp_core.replay import ReplayBuffer, episode_ids, neighbour_rows
 
 
 def small_config(algo: str, **kw) -> TrainConfig:
@@ -240,3 +240,46 @@ def test_edp_needs_a_diffusion_policy():
         TrainConfig(algo="gaussian", actor_update="edp")
     with pytest.raises(ValueError, match="actor_update"):
         TrainConfig(actor_update="onestep")
+
+
+def test_neighbour_rows_are_the_nearest_states_of_other_episodes():
+    # two episodes of three 1-D states: each row's nearest state outside its own episode, by hand
+    states = np.array([[0.0], [1.0], [2.0], [0.9], [5.0], [2.2]], np.float32)
+    has_next = np.array([True, True, False, True, True, False])
+    episode = episode_ids(has_next)
+    assert episode.tolist() == [0, 0, 0, 1, 1, 1]
+    everyone = np.ones(6, bool)
+    assert neighbour_rows(states, episode, everyone, chunk=4).tolist() == [3, 3, 5, 1, 2, 2]
+    # held-out rows (here 3) are never a neighbour: row 0's nearest of the rest is 2.2, row 1's too
+    assert neighbour_rows(states, episode, everyone & (np.arange(6) != 3)).tolist()[:2] == [5, 5]
+    with pytest.raises(ValueError, match="two episodes"):
+        neighbour_rows(states[:3], episode[:3], everyone[:3])
+
+
+@pytest.mark.parametrize("pair", ["successor", "neighbour"])
+def test_disc_pair_chooses_the_second_pair_that_d_sees(pair):
+    t = synthetic_transitions(5, 2, size=400, episode_len=40)
+    norm = Normalizer.fit(t.observations)
+    buf = ReplayBuffer(t, norm, pair=pair)
+    b = buf.sample(64, torch.Generator().manual_seed(0))
+    obs = norm.normalize(t.observations)
+    if pair == "successor":
+        assert torch.equal(b.pair_obs, b.next_obs) and torch.equal(b.pair_act, b.next_act)
+        assert b.mask.min() == 0  # an episode's last step has no successor pair
+    else:
+        nearest = neighbour_rows(obs, episode_ids(t.has_next), np.ones(len(t), bool))
+        rows = [int(np.flatnonzero((obs == r.numpy()).all(1))[0]) for r in b.obs]  # synthetic states are distinct
+        np.testing.assert_array_equal(b.pair_obs.numpy(), obs[nearest[rows]])
+        np.testing.assert_array_equal(b.pair_act.numpy(), t.actions[nearest[rows]])
+        assert not np.array_equal(b.pair_obs.numpy(), b.next_obs.numpy()) and b.mask.min() == 1
+    # the update's D(real) is D on (s, a, pair_obs, pair_act), computed before D's step
+    torch.manual_seed(0)
+    agent = Agent(small_config("dmgdp", disc_pair=pair), 5, 2)
+    with torch.no_grad():
+        by_hand = (agent.discriminator(b.obs, b.act, b.pair_obs, b.pair_act) * b.mask).sum() / b.mask.sum()
+    assert agent.update(b)["disc/d_real"].item() == pytest.approx(by_hand.item(), rel=1e-6)
+
+
+def test_an_unknown_disc_pair_is_refused():
+    with pytest.raises(ValueError, match="disc_pair"):
+        small_config("dmgdp", disc_pair="previous")
