@@ -7,6 +7,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from .config import DISC_PAIRS
 from .data import Normalizer, Transitions
 
 
@@ -60,24 +61,24 @@ class ReplayBuffer:
                  reward_scale: float = 1.0, reward_shift: float = 0.0, holdout: int = 0, pair: str = "successor"):
         """`pair`: TrainConfig.disc_pair, the second pair of D's input: "successor" (s', a'), or
         "neighbour" (s_n, a_n), the nearest training state from another episode (every row has one)."""
+        if pair not in DISC_PAIRS:
+            raise ValueError(f"unknown pair {pair!r}; choose one of {DISC_PAIRS}")
         t = transitions
         # Held-out rows, the same for every run on a dataset (a fixed seed, not the run's): diagnostics
         # such as D's AUROC are measured on pairs that no network trained on.
         heldout = np.zeros(len(t), bool)
         heldout[np.random.default_rng(0).choice(len(t), size=holdout, replace=False)] = True
         obs = normalizer.normalize(t.observations)
+        has_pair = t.has_next if pair == "successor" else np.ones(len(t), bool)  # the batch's mask
         columns = [
             obs, t.actions,
             ((t.rewards + reward_shift) * reward_scale)[:, None],
             normalizer.normalize(t.next_observations), t.next_actions,
-            (~t.terminals).astype(np.float32)[:, None], t.has_next.astype(np.float32)[:, None],
+            (~t.terminals).astype(np.float32)[:, None], has_pair.astype(np.float32)[:, None],
         ]
-        if pair == "neighbour":
+        if pair == "neighbour":  # two more columns; with the successor, the pair is (s', a') itself
             nearest = neighbour_rows(obs, episode_ids(t.has_next), ~heldout)
-            columns[-1] = np.ones((len(t), 1), np.float32)
             columns += [obs[nearest], t.actions[nearest]]
-        elif pair != "successor":
-            raise ValueError(f"unknown pair {pair!r}: expected successor or neighbour")
         self._widths = [c.shape[1] for c in columns]
         data = np.concatenate(columns, axis=1).astype(np.float32)
         self.heldout = torch.from_numpy(data[heldout]).to(device)

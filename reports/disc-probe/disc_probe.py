@@ -40,6 +40,8 @@ def probe(path: str, rows: int, seed: int) -> dict:
     torch.manual_seed(seed)
     agent, payload = agent_from_checkpoint(path)
     agent.eval()
+    if agent.config.disc_pair != "successor":  # the probe's cases are built from the data successor
+        raise SystemExit(f"{path}: D was trained on disc_pair={agent.config.disc_pair!r}; this probe reads successor pairs")
     transitions, _ = load_dataset(agent.config.dataset)
     buffer = ReplayBuffer(transitions, Normalizer.from_dict(payload["normalizer"]))
     b = buffer.sample(rows, torch.Generator().manual_seed(seed))
