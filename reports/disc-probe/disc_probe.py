@@ -12,6 +12,10 @@ like a BC term. This probe measures it on a trained `dmgdp` checkpoint, on data 
 - the direction of S_D's pull on the first action slot, cos(grad_a S_D, a - pi(s)), beside alpha Q's
   cos(grad_a Q_1, a - pi(s)): near 1, the term points at the data's action (BC); near 0, elsewhere.
 
+A checkpoint trained with `disc_pair: neighbour` is probed on its own pair form: the second pair is
+(s_n, a_n), the nearest state of another episode with its action, in place of (s', a') throughout,
+and the pull is also measured towards the neighbour's action, cos(grad_a S_D, a_n - pi(s)).
+
     python reports/disc-probe/disc_probe.py CHECKPOINT [CHECKPOINT ...] [--rows 4096] [--seed 0]
 
 Prints a table per checkpoint and one JSON line per checkpoint.
@@ -40,13 +44,11 @@ def probe(path: str, rows: int, seed: int) -> dict:
     torch.manual_seed(seed)
     agent, payload = agent_from_checkpoint(path)
     agent.eval()
-    if agent.config.disc_pair != "successor":  # the probe's cases are built from the data successor
-        raise SystemExit(f"{path}: D was trained on disc_pair={agent.config.disc_pair!r}; this probe reads successor pairs")
     transitions, _ = load_dataset(agent.config.dataset)
-    buffer = ReplayBuffer(transitions, Normalizer.from_dict(payload["normalizer"]))
+    buffer = ReplayBuffer(transitions, Normalizer.from_dict(payload["normalizer"]), pair=agent.config.disc_pair)
     b = buffer.sample(rows, torch.Generator().manual_seed(seed))
-    keep = b.mask > 0  # rows with a data successor
-    s, a, s2, a2 = b.obs[keep], b.act[keep], b.next_obs[keep], b.next_act[keep]
+    keep = b.mask > 0  # rows with D's second pair (every row for the neighbour form)
+    s, a, s2, a2 = b.obs[keep], b.act[keep], b.pair_obs[keep], b.pair_act[keep]
     perm = torch.randperm(len(s))
     D = agent.discriminator
 
@@ -75,7 +77,8 @@ def probe(path: str, rows: int, seed: int) -> dict:
     towards_data = a - pi
 
     result = {
-        "checkpoint": path, "dataset": agent.config.dataset, "step": int(payload.get("step", -1)), "rows": len(s),
+        "checkpoint": path, "dataset": agent.config.dataset, "disc_pair": agent.config.disc_pair,
+        "step": int(payload.get("step", -1)), "rows": len(s),
         "d_real": float(real.mean()),
         "d": {name: float(v.mean()) for name, v in cases.items()},
         "auroc_real_vs": {name: auroc(real.numpy(), v.numpy()) for name, v in cases.items()},
@@ -83,6 +86,7 @@ def probe(path: str, rows: int, seed: int) -> dict:
         "mean_sq_distance_pi_to_data_action": float(towards_data.pow(2).sum(-1).mean()),
         "mean_sq_noise_per_sigma": {str(sg): sg ** 2 * a.shape[1] for sg in SIGMAS},
         "cos_grad_score_to_data_action": _cosine(grad_score, towards_data),
+        "cos_grad_score_to_pair_action": _cosine(grad_score, a2 - pi),
         "cos_grad_q_to_data_action": _cosine(grad_q, towards_data),
         "cos_grad_score_grad_q": _cosine(grad_score, grad_q),
     }
@@ -90,17 +94,19 @@ def probe(path: str, rows: int, seed: int) -> dict:
 
 
 def _print(r: dict) -> None:
-    print(f"\n{r['checkpoint']} ({r['dataset']}, step {r['step']}, {r['rows']} data pairs)")
+    print(f"\n{r['checkpoint']} ({r['dataset']}, step {r['step']}, {r['rows']} data pairs,"
+          f" D's second pair: {r['disc_pair']})")
     print(f"  D(real) {r['d_real']:.3f}; mean |pi(s) - a|^2 {r['mean_sq_distance_pi_to_data_action']:.3f}")
     print(f"  {'pair':<36} {'mean D':>7} {'AUROC real vs it':>17}")
     for name, d in r["d"].items():
         print(f"  {name:<36} {d:>7.3f} {r['auroc_real_vs'][name]:>17.3f}")
-    print("  AUROC real vs a + noise: with the true (s', a') | with another row's (s', a') on both sides")
+    print("  AUROC real vs a + noise: with the row's own second pair | with another row's on both sides")
     for sigma, (true, cut) in r["auroc_noise_true_vs_cut_successor"].items():
         print(f"    sigma {sigma:<5} (E|noise|^2 {r['mean_sq_noise_per_sigma'][sigma]:.3f}): {true:.3f} | {cut:.3f}")
     print(f"  cos(grad_a S_D, a - pi(s)) {r['cos_grad_score_to_data_action']:.3f};"
           f" cos(grad_a Q_1, a - pi(s)) {r['cos_grad_q_to_data_action']:.3f};"
-          f" cos(grad_a S_D, grad_a Q_1) {r['cos_grad_score_grad_q']:.3f}")
+          f" cos(grad_a S_D, grad_a Q_1) {r['cos_grad_score_grad_q']:.3f};"
+          f" cos(grad_a S_D, a2 - pi(s)) {r['cos_grad_score_to_pair_action']:.3f} (a2: the second pair's action)")
 
 
 def main() -> None:
