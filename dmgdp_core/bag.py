@@ -93,21 +93,34 @@ class BagRecorder:
                     s.get_publisher_count() > 0 for s in self.subscriptions.values()):
                 self._subscribe(self._gate)
 
+    def _drain(self, quiet_s: float = 0.3, limit_s: float = 5.0) -> None:
+        """Messages already received but not yet taken would be lost with the node: take them until none
+        has come for `quiet_s` (a recorder that lags its publishers holds some when the run ends)."""
+        deadline = time.monotonic() + limit_s
+        written, quiet_since = sum(self.counts.values()), time.monotonic()
+        while time.monotonic() - quiet_since < quiet_s and time.monotonic() < deadline:
+            self._executor.spin_once(timeout_sec=0.02)
+            if sum(self.counts.values()) != written:
+                written, quiet_since = sum(self.counts.values()), time.monotonic()
+
     def _write(self, connection, topic: str, data: bytes) -> None:
         self._writer.write(connection, time.time_ns(), data)
         self.counts[topic] += 1
 
-    def wait_for(self, topic: str, count: int, timeout_s: float) -> bool:
-        """Until `count` messages of `topic` are written (what the publisher says it sent), or timeout."""
+    def wait_for(self, counts: dict[str, int], timeout_s: float) -> dict[str, int]:
+        """Until each topic has at least its count of messages written (what its publisher says it sent),
+        or timeout; returns the topics that fell short, with how many they hold."""
         deadline = time.monotonic() + timeout_s
-        while self.counts[topic] < count and time.monotonic() < deadline:
+        while any(self.counts[t] < n for t, n in counts.items()) and time.monotonic() < deadline:
             time.sleep(0.02)
-        return self.counts[topic] >= count
+        return {t: self.counts[t] for t, n in counts.items() if self.counts[t] < n}
 
     def close(self, keep: bool = True) -> None:
-        """Stop and write the bag's index and metadata; the bag appears under its name only now."""
+        """Take what has arrived, stop, and write the bag's index and metadata; the bag appears under its
+        name only now."""
         self._stop.set()
         self._thread.join()
+        self._drain()
         self._executor.shutdown()
         self._node.destroy_node()
         self._context.try_shutdown()

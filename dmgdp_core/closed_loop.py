@@ -32,6 +32,7 @@ TRANSITION_TOPIC = "/transition"
 BAG_TOPICS = {"/observation": "std_msgs/msg/Float64MultiArray", "/action": "std_msgs/msg/Float64MultiArray",
               TRANSITION_TOPIC: "std_msgs/msg/Float64MultiArray", "/clock": "rosgraph_msgs/msg/Clock",
               "/policy_node/policy_info": "diagnostic_msgs/msg/DiagnosticArray"}
+PER_STEP_TOPICS = tuple(BAG_TOPICS)  # each carries at least one message per bridge step (/action one more at the stop)
 
 
 BRIDGE_LAYOUTS = ("one", "per-robot")  # bridge processes of a fleet closed loop
@@ -209,12 +210,15 @@ class FleetResult:
 
 
 def _close_bag(recorder: BagRecorder, steps: int, echo) -> list[str]:
-    """Wait (briefly) until the bag holds every transition the bridge published, then write it."""
-    complete = recorder.wait_for(TRANSITION_TOPIC, steps, timeout_s=10.0)
+    """Wait (briefly) until the bag holds a message per step on every topic, then write it. Only missing
+    transitions fail the run: they are the dataset; the others are the nodes' own topics at their QoS."""
+    short = recorder.wait_for({topic: steps for topic in PER_STEP_TOPICS}, timeout_s=10.0)
     recorder.close()
     counts = ", ".join(f"{topic} {recorder.counts[topic]}" for topic in BAG_TOPICS)
     echo(f"bag {recorder.path}: {counts} messages")
-    if complete:
+    for topic in short:
+        echo(f"  warning: {topic}: {recorder.counts[topic]} of the {steps} steps' messages were recorded")
+    if TRANSITION_TOPIC not in short:
         return []
     return [f"the bag holds {recorder.counts[TRANSITION_TOPIC]} of the {steps} transitions the bridge published"]
 
