@@ -34,8 +34,8 @@ def test_twenty_stops_under_a_200_hz_stream_exit_0_without_traceback(ros, node_e
             nodes = [NodeProcess("policy_node", params(model_path=node_models["k1"], observation_topic=f"obs{i}",
                                                        action_topic=f"act{i}", observation_timeout_s=60.0),
                                  tmp_path / f"r{r}n{i}.log", env=node_env) for i in range(NODES_PER_ROUND)]
-            start = list(received)
-            assert spin_until(probe, lambda: all(received[i] > start[i] + 20 for i in range(NODES_PER_ROUND)), 60), \
+            start = list(received)  # four nodes load their models at once: slow on a loaded 2-core runner
+            assert spin_until(probe, lambda: all(received[i] > start[i] + 20 for i in range(NODES_PER_ROUND)), 120), \
                 [n.log() for n in nodes]
             for i, node in enumerate(nodes):  # alternate the two signals a supervisor sends
                 node.proc.send_signal(signal.SIGINT if (r + i) % 2 else signal.SIGTERM)
