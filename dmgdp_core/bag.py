@@ -14,6 +14,7 @@ import shutil
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -41,10 +42,13 @@ class BagRecorder:
     rosbag2 at `path` (written under `path`.partial, renamed when closed: a bag is whole or absent).
     The receive time (system clock, ns) is each message's bag timestamp, as `ros2 bag record` does.
     With `gate_topic`, that topic is subscribed to only once every other one has a matched publisher:
-    a publisher that waits for a subscriber on it (the bridge) then starts with everything recorded."""
+    a publisher that waits for a subscriber on it (the bridge) then starts with everything recorded.
+    Discovery runs on each side on its own, and a writer sends only to the readers it has matched, so
+    `gate_when` ((type name, topic, predicate)) holds the gate until a message on that topic (not
+    recorded) passes the predicate too: the publishers' own word that they have matched us."""
 
     def __init__(self, path: str | Path, topics: dict[str, str], custom_data: dict[str, str] | None = None,
-                 gate_topic: str | None = None):
+                 gate_topic: str | None = None, gate_when: tuple[str, str, Callable] | None = None):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -74,6 +78,13 @@ class BagRecorder:
         for topic in self._topics:
             if topic != gate_topic:
                 self._subscribe(topic)
+        self._publishers_ready = threading.Event()
+        if gate_when is None:
+            self._publishers_ready.set()
+        else:
+            type_name, topic, predicate = gate_when
+            self._gate_subscription = self._node.create_subscription(
+                _message_class(type_name), topic, lambda msg: predicate(msg) and self._publishers_ready.set(), 10)
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self._node)
         self._stop = threading.Event()
@@ -89,8 +100,8 @@ class BagRecorder:
     def _spin(self) -> None:
         while not self._stop.is_set():
             self._executor.spin_once(timeout_sec=0.05)
-            if self._gate is not None and self._gate not in self.subscriptions and all(
-                    s.get_publisher_count() > 0 for s in self.subscriptions.values()):
+            if self._gate is not None and self._gate not in self.subscriptions and self._publishers_ready.is_set() \
+                    and all(s.get_publisher_count() > 0 for s in self.subscriptions.values()):
                 self._subscribe(self._gate)
 
     def _drain(self, quiet_s: float = 0.3, limit_s: float = 5.0) -> None:

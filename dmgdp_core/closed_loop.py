@@ -32,6 +32,7 @@ TRANSITION_TOPIC = "/transition"
 BAG_TOPICS = {"/observation": "std_msgs/msg/Float64MultiArray", "/action": "std_msgs/msg/Float64MultiArray",
               TRANSITION_TOPIC: "std_msgs/msg/Float64MultiArray", "/clock": "rosgraph_msgs/msg/Clock",
               "/policy_node/policy_info": "diagnostic_msgs/msg/DiagnosticArray"}
+GATE_DIAGNOSTICS_PERIOD_S = 0.1  # while recording: how soon the node's matched-reader counts reach the gate
 PER_STEP_TOPICS = tuple(BAG_TOPICS)  # each carries at least one message per bridge step (/action one more at the stop)
 
 
@@ -139,11 +140,12 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
 
     recorder = None
     if record_bag:  # started before the nodes; the bridge waits for it on the transition topic
-        node_cmd += ["-p", "publish_info:=true"]
+        node_cmd += ["-p", "publish_info:=true", "-p", f"diagnostics_period_s:={GATE_DIAGNOSTICS_PERIOD_S}"]
         os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
         recorder = BagRecorder(record_bag, BAG_TOPICS, {
             META_ENV_ID: env_id, META_MODEL_SHA256: runtime.sha256, META_SEED: str(seed),
-            META_TRANSITION_TOPIC: TRANSITION_TOPIC}, gate_topic=TRANSITION_TOPIC)
+            META_TRANSITION_TOPIC: TRANSITION_TOPIC}, gate_topic=TRANSITION_TOPIC,
+            gate_when=("diagnostic_msgs/msg/DiagnosticArray", "/diagnostics", _node_sends_to_recorder))
     echo(f"closed loop: {Path(model).name} on {env_id}, {episodes} episode(s)"
          + (f" x {robots} robots" if robots > 1 else "") + f", {mode}, seed {seed}, "
          f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {log_dir}")
@@ -207,6 +209,16 @@ class FleetResult:
         returns = [r for s in per_robot for r in s["returns"]]
         return {"robots": per_robot, "return_mean": float(np.mean(returns)) if returns else None,
                 "ok": not problems, "problems": problems}
+
+
+def _node_sends_to_recorder(diagnostics) -> bool:
+    """The policy node's own count of its matched readers: the bridge and the recorder on the actions, the
+    recorder on policy_info. Until then the first steps' actions would reach the bridge but not the bag."""
+    for status in diagnostics.status:
+        values = {kv.key: kv.value for kv in status.values}
+        if "info_subscribers" in values:
+            return int(values["action_subscribers"]) >= 2 and int(values["info_subscribers"]) >= 1
+    return False
 
 
 def _close_bag(recorder: BagRecorder, steps: int, echo) -> list[str]:

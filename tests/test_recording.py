@@ -56,6 +56,20 @@ def test_a_directory_that_is_no_bag_is_refused(tmp_path):
         read_transitions(tmp_path)
 
 
+def test_the_recording_starts_only_once_the_node_counts_the_recorder_among_its_readers():
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    from dmgdp_core.closed_loop import _node_sends_to_recorder
+
+    def diagnostics(**values):
+        return DiagnosticArray(status=[DiagnosticStatus(values=[KeyValue(key=k, value=v) for k, v in values.items()])])
+
+    assert not _node_sends_to_recorder(diagnostics(action_subscribers="1", info_subscribers="1"))  # the bridge only
+    assert not _node_sends_to_recorder(diagnostics(action_subscribers="2", info_subscribers="0"))
+    assert not _node_sends_to_recorder(diagnostics(action_subscribers="2"))  # a node without policy_info
+    assert _node_sends_to_recorder(diagnostics(action_subscribers="2", info_subscribers="1"))
+
+
 def test_a_recorded_closed_loop_becomes_a_dataset_with_the_same_returns_that_trains(hopper_model, tmp_path):
     from rosbags.rosbag2 import Reader
 
@@ -68,9 +82,9 @@ def test_a_recorded_closed_loop_becomes_a_dataset_with_the_same_returns_that_tra
     with Reader(bag) as reader:  # the library's own reader: every topic is there, with the step counts
         counts = {c.topic: c.msgcount for c in reader.connections}
         assert reader.storage.metadata.custom["dmgdp.env_id"] == "Hopper-v5"
-    assert counts["/transition"] == steps and counts["/observation"] == steps
-    assert counts["/policy_node/policy_info"] == steps and counts["/clock"] == steps
-    assert counts["/action"] >= steps  # and the safe action the node sends as it stops
+    assert counts["/transition"] == steps and counts["/observation"] == steps, proc.stdout
+    assert counts["/policy_node/policy_info"] == steps and counts["/clock"] == steps, proc.stdout
+    assert counts["/action"] >= steps, proc.stdout  # and the safe action the node sends as it stops
     assert not (tmp_path / "run.bag.partial").exists()
 
     root = tmp_path / "datasets"
@@ -84,3 +98,4 @@ def test_a_recorded_closed_loop_becomes_a_dataset_with_the_same_returns_that_tra
     assert (out / "checkpoint.pt").is_file()
     again = run_cli("bag2minari", str(bag), "--dataset-id", "rec/hopper-v0", "--root", str(root), check=False)
     assert again.returncode != 0 and "already exists" in again.stderr
+

@@ -344,6 +344,7 @@ class Robot:
                   "armed": str(node.active and self.armed).lower(),
                   # who listens: a controller that is not matched yet would miss the actions sent now
                   "action_subscribers": str(self.action_pub.get_subscription_count()),
+                  **({"info_subscribers": str(self.info_pub.get_subscription_count())} if self.info_pub else {}),
                   "ood_score": "" if self.last_ood is None else f"{self.last_ood:.6g}",
                   "ood_threshold": "" if threshold is None else f"{threshold:.6g}"}
         if self.name:

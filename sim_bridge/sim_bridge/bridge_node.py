@@ -196,11 +196,12 @@ class SimRobot:
             raise EpisodeFailed(f"no policy on {self.obs_pub.topic_name} -> {self.action_sub.topic_name} "
                                 f"after {timeout} s")
         # A recording must not miss the first steps: the recorder's transition subscription, and this
-        # side's match of its observation subscription too (a writer sends only to the readers it has
-        # matched, and discovery runs on each side on its own).
+        # side's match of its observation and /clock subscriptions too (a writer sends only to the readers
+        # it has matched, and discovery runs on each side on its own).
+        clock = self.node.clock_pub
         if self.transition_pub is not None and not spin_until(self.node, lambda: (
-                self.transition_pub.get_subscription_count() > 0 and self.obs_pub.get_subscription_count() > 1),
-                timeout):
+                self.transition_pub.get_subscription_count() > 0 and self.obs_pub.get_subscription_count() > 1
+                and (clock is None or clock.get_subscription_count() > 0)), timeout):
             raise EpisodeFailed(f"no recorder on {self.transition_pub.topic_name} and {self.obs_pub.topic_name} "
                                 f"after {timeout} s")
 
