@@ -6,19 +6,22 @@
 #   bash models/retrain.sh dmgdp          # or dql; about 5.5 h (dmgdp) of one AVX2 EPYC core
 #
 # STEPS, RUN_ROOT and MODELS override the length (>= 100000 for a shipped model), where the run
-# folder goes and where the model is written. Run from the repository root after `make setup`.
+# folder goes and where the model is written; THREADS=2 trains a lone run 1.3-1.7x faster on two
+# cores (`dmgdp bench train-step --threads N`; threads may change on a resume). Run from the
+# repository root after `make setup`.
 set -euo pipefail
 algo=${1:?usage: bash models/retrain.sh dmgdp|dql}
 steps=${STEPS:-100000}
 run=${RUN_ROOT:-runs}/hc-medium-$algo
 model=${MODELS:-models}/halfcheetah-medium-$algo.onnx
-export MINARI_DATASETS_PATH=${MINARI_DATASETS_PATH:-$PWD/../shared/datasets} OMP_NUM_THREADS=1
+threads=${THREADS:-1}
+export MINARI_DATASETS_PATH=${MINARI_DATASETS_PATH:-$PWD/../shared/datasets} OMP_NUM_THREADS=$threads
 dmgdp=.venv/bin/dmgdp
 
 resume=()
 if [ -f "$run/checkpoint.pt" ]; then resume=(--resume); fi
 $dmgdp train --dataset d4rlgen/halfcheetah/medium-v0 --algo "$algo" --steps "$steps" --run-dir "$run" \
-    --seed 0 --eval-every 25000 --eval-episodes 3 --set checkpoint_every=5000 "${resume[@]}"
+    --seed 0 --eval-every 25000 --eval-episodes 3 --set checkpoint_every=5000 --set threads="$threads" "${resume[@]}"
 mkdir -p "$(dirname "$model")"
 $dmgdp export "$run/checkpoint.pt" --out "$model" --candidates 50 --verify  # bounds and OOD calibration in
 $dmgdp eval "$model" --episodes 10 --seed 100 | tee "$run/eval-onnx.txt"
