@@ -217,7 +217,10 @@ def _node_sends_to_recorder(diagnostics) -> bool:
     for status in diagnostics.status:
         values = {kv.key: kv.value for kv in status.values}
         if "info_subscribers" in values:
-            return int(values["action_subscribers"]) >= 2 and int(values["info_subscribers"]) >= 1
+            try:
+                return int(values["action_subscribers"]) >= 2 and int(values["info_subscribers"]) >= 1
+            except (KeyError, ValueError):  # another node's /diagnostics: not the answer awaited
+                continue
     return False
 
 

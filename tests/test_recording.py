@@ -67,6 +67,7 @@ def test_the_recording_starts_only_once_the_node_counts_the_recorder_among_its_r
     assert not _node_sends_to_recorder(diagnostics(action_subscribers="1", info_subscribers="1"))  # the bridge only
     assert not _node_sends_to_recorder(diagnostics(action_subscribers="2", info_subscribers="0"))
     assert not _node_sends_to_recorder(diagnostics(action_subscribers="2"))  # a node without policy_info
+    assert not _node_sends_to_recorder(diagnostics(action_subscribers="two", info_subscribers="1"))
     assert _node_sends_to_recorder(diagnostics(action_subscribers="2", info_subscribers="1"))
 
 
@@ -98,4 +99,3 @@ def test_a_recorded_closed_loop_becomes_a_dataset_with_the_same_returns_that_tra
     assert (out / "checkpoint.pt").is_file()
     again = run_cli("bag2minari", str(bag), "--dataset-id", "rec/hopper-v0", "--root", str(root), check=False)
     assert again.returncode != 0 and "already exists" in again.stderr
-
