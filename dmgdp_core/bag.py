@@ -118,13 +118,12 @@ class BagRecorder:
         self._writer.write(connection, time.time_ns(), data)
         self.counts[topic] += 1
 
-    def wait_for(self, counts: dict[str, int], timeout_s: float) -> dict[str, int]:
+    def wait_for(self, counts: dict[str, int], timeout_s: float) -> None:
         """Until each topic has at least its count of messages written (what its publisher says it sent),
-        or timeout; returns the topics that fell short, with how many they hold."""
+        or timeout."""
         deadline = time.monotonic() + timeout_s
         while any(self.counts[t] < n for t, n in counts.items()) and time.monotonic() < deadline:
             time.sleep(0.02)
-        return {t: self.counts[t] for t, n in counts.items() if self.counts[t] < n}
 
     def close(self, keep: bool = True) -> None:
         """Take what has arrived, stop, and write the bag's index and metadata; the bag appears under its

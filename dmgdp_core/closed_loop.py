@@ -31,9 +31,8 @@ TRANSITION_TOPIC = "/transition"
 # what --record-bag records: the node's input and output, the bridge's steps, sim time, the node's info
 BAG_TOPICS = {"/observation": "std_msgs/msg/Float64MultiArray", "/action": "std_msgs/msg/Float64MultiArray",
               TRANSITION_TOPIC: "std_msgs/msg/Float64MultiArray", "/clock": "rosgraph_msgs/msg/Clock",
-              "/policy_node/policy_info": "diagnostic_msgs/msg/DiagnosticArray"}
+              "/policy_node/policy_info": "diagnostic_msgs/msg/DiagnosticArray"}  # each: a message per step
 GATE_DIAGNOSTICS_PERIOD_S = 0.1  # while recording: how soon the node's matched-reader counts reach the gate
-PER_STEP_TOPICS = tuple(BAG_TOPICS)  # each carries at least one message per bridge step (/action one more at the stop)
 
 
 BRIDGE_LAYOUTS = ("one", "per-robot")  # bridge processes of a fleet closed loop
@@ -227,10 +226,11 @@ def _node_sends_to_recorder(diagnostics) -> bool:
 def _close_bag(recorder: BagRecorder, steps: int, echo) -> list[str]:
     """Wait (briefly) until the bag holds a message per step on every topic, then write it. Only missing
     transitions fail the run: they are the dataset; the others are the nodes' own topics at their QoS."""
-    short = recorder.wait_for({topic: steps for topic in PER_STEP_TOPICS}, timeout_s=10.0)
-    recorder.close()
+    recorder.wait_for({topic: steps for topic in BAG_TOPICS}, timeout_s=10.0)
+    recorder.close()  # takes what is still arriving: count only after it
     counts = ", ".join(f"{topic} {recorder.counts[topic]}" for topic in BAG_TOPICS)
     echo(f"bag {recorder.path}: {counts} messages")
+    short = [topic for topic in BAG_TOPICS if recorder.counts[topic] < steps]
     for topic in short:
         echo(f"  warning: {topic}: {recorder.counts[topic]} of the {steps} steps' messages were recorded")
     if TRANSITION_TOPIC not in short:
