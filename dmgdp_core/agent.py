@@ -16,7 +16,7 @@ from . import losses
 from .config import TrainConfig
 from .replay import Batch
 from .networks import StackedDiscriminator, TwinCritic
-from .scores import auroc
+from dmgdp_runtime.scores import auroc
 from .policies import make_policy
 
 
@@ -240,19 +240,18 @@ class Agent(nn.Module):
 
     # ------------------------------------------------------------------ acting and state
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, candidates: int = 50, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Action selection of the base method. obs: [B, S] normalised -> [B, A] in [-1, 1].
-
-        K = 1: a single sample. K > 1: K samples per state, one picked by softmax over
-        min(Q'_1, Q'_2) (temperature 1), as in Diffusion-QL's evaluation."""
-        if candidates == 1:
-            return self.actor.sample(obs)
+    def act(self, obs: torch.Tensor, candidates: int, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """The served policy. obs: [B, S] normalised; noise: [B, K, *actor.noise_shape(1)[1:]] or None
+        -> [B, A] in [-1, 1]: K samples per state, one taken by `select_candidate`."""
         batch = obs.shape[0]
-        obs_rpt = obs.repeat_interleave(candidates, dim=0)
-        actions = self.actor.sample(obs_rpt)
-        q = self.critic_target.q_min(obs_rpt, actions).view(batch, candidates)
-        idx = torch.multinomial(torch.softmax(q, dim=1), 1, generator=generator).squeeze(1)
-        return actions.view(batch, candidates, -1)[torch.arange(batch, device=obs.device), idx]
+        obs_k = obs.repeat_interleave(candidates, dim=0)
+        if noise is not None:
+            noise = noise.reshape(batch * candidates, *noise.shape[2:])
+        actions = self.actor.sample(obs_k, noise)
+        if candidates == 1:
+            return actions
+        q = self.critic_target.q_min(obs_k, actions).view(batch, candidates)
+        return select_candidate(q, actions.view(batch, candidates, -1))[0]
 
     def training_state(self) -> dict:
         """Everything needed to continue training bit for bit."""
@@ -272,3 +271,12 @@ class Agent(nn.Module):
             scheduler.load_state_dict(s)
         if self.disc_opt is not None:
             self.disc_opt.load_state_dict(state["disc_opt"])
+
+
+def select_candidate(q: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The one selection rule among K candidates, argmax over min(Q'_1, Q'_2): training evaluation,
+    the export's torch reference and (in ONNX ops) its graph. q: [B, K]; actions: [B, K, A] ->
+    (action [B, A], its q [B])."""
+    idx = q.argmax(dim=1)
+    rows = torch.arange(q.shape[0], device=q.device)
+    return actions[rows, idx], q[rows, idx]

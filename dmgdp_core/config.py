@@ -39,26 +39,24 @@ CONFIDENCE_FORMS = ("sample", "batch")
 Q_TERMS = ("paper", "diffusion_ql")
 ACTOR_UPDATES = ("chain", "edp")
 DISC_PAIRS = ("successor", "neighbour")  # replay.ReplayBuffer
+RENAMED = {"eval_candidates": "candidates"}  # config keys of files written under an older name
 
 
 @dataclass
 class TrainConfig:
-    """Everything that defines a training run. Defaults follow official Diffusion-QL (README, "dql against official Diffusion-QL")."""
+    """Everything that defines a training run. Defaults follow official Diffusion-QL where the paper is
+    silent; where they differ, docs/results.md says what was measured."""
 
     # --- run ---
     dataset: str = "d4rlgen/halfcheetah/medium-v0"  # Minari id (MINARI_DATASETS_PATH) or a dataset folder
     algo: str = "dmgdp"  # one of ALGORITHMS
     seed: int = 0
     device: str = "cpu"
-    # torch intra-op threads: 1 by default, so that side-by-side jobs (a sweep) share the cores well;
-    # what more threads buy is measured in the README, "Training speed and bf16".
-    threads: int = 1
-    # fp32, or bf16: the update under torch.autocast(bfloat16), so matmuls run in bfloat16 (AMX tiles
-    # on this CPU, tensor cores on a GPU) while weights, optimiser state and losses stay float32.
+    threads: int = 1  # torch intra-op threads: side-by-side jobs (a sweep) share the cores best at 1
+    # bf16: the update under torch.autocast(bfloat16); weights, optimiser state and losses stay float32
     precision: str = "fp32"
-    # torch.compile (inductor) over the actor's reverse chain, the one part where it paid here:
-    # 1.2x on the chain's forward + backward, 0.9x on a plain MLP (reports/compile-cpu-small). The
-    # chain's noise is drawn eagerly, so a compiled run draws the same random numbers as an eager one.
+    # torch.compile over the actor's reverse chain (the part where it pays); its noise is drawn
+    # eagerly, so a compiled run draws the same random numbers as an eager one
     compile: bool = False
     steps: int = 1_000_000  # gradient steps
     batch_size: int = 256
@@ -70,20 +68,16 @@ class TrainConfig:
     beta_max: float = 10.0
     disc_hidden: tuple[int, int] = (400, 300)  # discriminator widths
     # The reverse step (schedule.VPSchedule), shared by training, evaluation and the exported model:
-    # "literal" is Eq. 10 with sigma_i = sqrt(beta_i); "posterior" is DDPM's posterior with a^0
-    # clipped to the action box (official Diffusion-QL). The same bc weights sampled both ways scored
-    # higher and fell closer to each state's data action with "posterior" (reports/samplers-bc).
+    # "literal" is Eq. 10; "posterior" is DDPM's posterior with a^0 clipped to the action box
+    # (official Diffusion-QL), which falls closer to the data's actions
     sampler: str = "posterior"
 
     # --- optimisation ---
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
-    # D at the actor's pace (the public code's 3e-5 left D(fake) above D(real) with the paper's
-    # other terms; reports/tuning-cpu-small, tuning rounds 1-3)
-    disc_lr: float = 3e-4
-    # Cosine decay of actor and critic lr over `steps`, or constant: constant scored higher for both
-    # algorithms (+12 and +17 on halfcheetah-medium, reports/tuning-3-cpu-small). A cosine whose
-    # T_max is the run length stops learning over a short run's last quarter.
+    disc_lr: float = 3e-4  # D at the actor's pace: slower, D is fooled (D(fake) > D(real))
+    # cosine decay of actor and critic lr over `steps`; off, since a cosine ending at the run's
+    # length stops a short run's learning early
     lr_decay: bool = False
     grad_clip: float = 9.0  # max gradient norm of actor and critics; 0 disables
     discount: float = 0.99
@@ -91,9 +85,7 @@ class TrainConfig:
     ema_decay: float = 0.995  # target (EMA) actor
     ema_start: int = 1000  # before this step the target actor copies the actor
     ema_every: int = 5
-    # d: actor updated every d steps (Alg. 1 uses 2); official Diffusion-QL updates it every step,
-    # which gained 5-7 points for both algorithms at equal steps (reports/tuning-cpu-small)
-    policy_delay: int = 1
+    policy_delay: int = 1  # d: the actor is updated every d steps (Alg. 1: 2; official Diffusion-QL: 1)
     # The Q term of Eq. 17: "paper", -Q_1(s, pi(s)) / E|Q_1(s, a)| (alpha over the data's pairs, as
     # TD3+BC); "diffusion_ql", the official code's -Q_i(s, pi(s)) / E|Q_j(s, pi(s))|, i random, j the other
     q_term: str = "paper"
@@ -111,28 +103,23 @@ class TrainConfig:
     # --- DMGDP terms ---
     lam: float = 1.0  # lambda: weight of the BC / diffusion loss in Eq. 17
     eta: float = 1.0  # Diffusion-QL's eta: weight of the Q term (its per-task presets set this, not lam)
-    # mu, WGAN-GP gradient penalty (Eq. 18): 10 in WGAN-GP, 0.5 in the public code. Through D's Sigmoid
-    # the adversarial gradient is scaled by at most 0.25 and the penalty is not: 1 keeps D learning.
+    # mu, the WGAN-GP gradient penalty (Eq. 18): through D's Sigmoid the adversarial gradient is
+    # scaled by at most 0.25 and the penalty is not, so WGAN-GP's 10 would stop D learning
     gp_weight: float = 1.0
-    # weight of S_D in Eq. 17: 1 in the paper (the actor then fooled D, D(fake) > D(real)), 0.01 in
-    # the public code (D won, the ratio switched BC off); 0.1 keeps S_D a regulariser
+    # weight of S_D in Eq. 17: at 1 the actor fools D; small, S_D stays a regulariser
     score_weight: float = 0.1
-    # c in S_D = -log(c - D) (Eq. 15; the paper gives no value). dS_D/dD = 1 / (c - D) is at most
-    # 1 / (c - 1): with c = 1.01 that is 100, the score's gradient swamped alpha * Q, the actor fooled
-    # D (D(fake) > D(real) throughout) and halfcheetah-medium collapsed to a score of -0.5 at 25k steps
-    # (the model card). c = 2 bounds it by 1, the scale of the normalised Q term.
+    # c in S_D = -log(c - D) (Eq. 15; the paper gives no value): the slope 1 / (c - D) is at most
+    # 1 / (c - 1), so c = 2 keeps it at the scale of the normalised Q term
     score_c: float = 2.0
     disc_steps: int = 1  # D updates per iteration on the iteration's batch (WGAN-GP uses 5)
-    # The second pair of D's stacked input (Prop. 3: a neighbouring pair, ||s - s_n|| <= delta).
-    # "successor": (s', a'), the data's next step. D then judges a by inverse dynamics from (s, s') and
-    # S_D pulls pi(s) towards the logged action, a second BC (reports/disc-probe). "neighbour": the
-    # nearest data state from another episode and its action, which carry no dynamics about a, and are
-    # nearer (halfcheetah-medium, normalised: median |s - s_n| 0.90 against |s - s'| 4.65).
+    # The second pair of D's stacked input (Prop. 3: a neighbouring pair): "successor", (s', a'), the
+    # data's next step; "neighbour", the nearest data state of another episode and its action, which
+    # carry no dynamics about a (replay.neighbour_rows)
     disc_pair: str = "successor"
     d_min: float = 1e-3  # D(s, a) floor in the confidence ratio's denominator
-    # Eq. 14: "sample", the paper's per-sample ratio, or "batch", a ratio of batch means (public code).
-    # Bounded to [0.5, 2]: a D that wins cannot switch the BC term off, one that is fooled cannot
-    # more than double it (reports/tuning-3-cpu-small: the ratio sat at its floor; read its notes).
+    # Eq. 14: "sample", the paper's per-sample ratio, or "batch", a ratio of batch means (public code),
+    # kept in [confidence_min, confidence_max]: a D that wins cannot switch the BC term off, one that
+    # is fooled cannot more than double it
     confidence: str = "batch"
     confidence_min: float = 0.5
     confidence_max: float = 2.0
@@ -140,7 +127,9 @@ class TrainConfig:
     # --- evaluation, logging, checkpoints ---
     eval_every: int = 50_000  # 0 disables periodic evaluation
     eval_episodes: int = 10
-    eval_candidates: int = 50  # K actions sampled, one picked by softmax over min-Q (Diffusion-QL)
+    # K: actions sampled per served action, the one of highest min(Q'_1, Q'_2) taken
+    # (agent.select_candidate). Training evaluation, `dmgdp eval` and `dmgdp export` read it here.
+    candidates: int = 50
     log_every: int = 1_000
     checkpoint_every: int = 10_000
 
@@ -152,7 +141,7 @@ class TrainConfig:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown algo {self.algo!r}; choose one of {sorted(ALGORITHMS)}")
         positive = ("steps", "batch_size", "hidden_dim", "n_timesteps", "policy_delay", "disc_steps",
-                    "ema_every", "backup_samples", "eval_candidates", "log_every",
+                    "ema_every", "backup_samples", "candidates", "log_every",
                     "checkpoint_every", "threads")
         for name in positive:
             if getattr(self, name) < 1:
@@ -187,6 +176,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
+        values = {RENAMED.get(k, k): v for k, v in values.items()}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:

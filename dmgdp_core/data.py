@@ -18,9 +18,9 @@ from typing import Iterable, NamedTuple
 
 import numpy as np
 
-from export.runtime import action_scale
+from dmgdp_runtime.runtime import action_scale
 
-from .goals import flatten, observation_parts, space_sizes
+from dmgdp_runtime.goals import flatten, observation_parts, space_sizes
 
 
 class DatasetError(ValueError):

@@ -6,28 +6,31 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from export.runtime import action_scale
+from dmgdp_runtime.runtime import action_scale, draw_noise
 
 from .checkpoint import CheckpointError, agent_from_checkpoint
 from .config import SAMPLERS
 from .data import Normalizer, load_dataset
-from .rollout import EvalResult, run_episodes
-from .scores import reference_scores
+from dmgdp_runtime.rollout import EvalResult, run_episodes
+from dmgdp_runtime.scores import reference_scores
 
 
 class TorchPolicy:
     """Maps raw environment observations to environment actions with an agent (normalisation in,
-    action bounds out)."""
+    action bounds out), drawing its noise as the runtime does (`draw_noise`): with the same seed it
+    computes what the exported model serves, up to float differences."""
 
-    def __init__(self, agent, normalizer: Normalizer, action_low, action_high, candidates: int = 50,
-                 device: str = "cpu"):
+    def __init__(self, agent, normalizer: Normalizer, action_low, action_high, candidates: int,
+                 seed: int | None = None, device: str = "cpu"):
         self.agent, self.normalizer, self.candidates, self.device = agent, normalizer, candidates, device
         self.center, self.half = action_scale(action_low, action_high)
+        self.rng = np.random.default_rng(seed)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(self.normalizer.normalize(np.asarray(obs)[None]), device=self.device)
-        a = self.agent.act(x, self.candidates)[0].cpu().numpy().astype(np.float64)
-        return self.center + self.half * a
+        noise = draw_noise(self.rng, 1, self.candidates, self.agent.actor.noise_shape(1)[1:])
+        a = self.agent.act(x, self.candidates, torch.as_tensor(noise, device=self.device))
+        return self.center + self.half * a[0].cpu().numpy().astype(np.float64)
 
 
 def load_for_eval(path: str, sampler: str | None = None):
@@ -42,7 +45,7 @@ def load_for_eval(path: str, sampler: str | None = None):
     return agent, payload
 
 
-def evaluate_checkpoint(path: str, episodes: int = 10, candidates: int = 50, seed: int = 100,
+def evaluate_checkpoint(path: str, episodes: int = 10, candidates: int | None = None, seed: int = 100,
                         env_id: str | None = None, max_episode_steps: int | None = None,
                         sampler: str | None = None) -> EvalResult:
     agent, payload = load_for_eval(path, sampler)
@@ -50,9 +53,8 @@ def evaluate_checkpoint(path: str, episodes: int = 10, candidates: int = 50, see
     env_id = env_id or info.get("env_id")
     if not env_id:
         raise CheckpointError(f"checkpoint {path} names no environment; pass --env")
-    torch.manual_seed(seed)
     policy = TorchPolicy(agent, Normalizer.from_dict(payload["normalizer"]), info["action_low"],
-                         info["action_high"], candidates)
+                         info["action_high"], candidates or agent.config.candidates, seed)
     ref = reference_scores(env_id, info.get("ref_min_score"), info.get("ref_max_score"))
     return run_episodes(policy, env_id, episodes, seed, ref, max_episode_steps or info.get("max_episode_steps"))
 

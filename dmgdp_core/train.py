@@ -20,8 +20,8 @@ from .plots import plot_learning_curves
 from .data import DatasetInfo, Normalizer, Transitions, load_dataset
 from .replay import ReplayBuffer
 from .evaluate import TorchPolicy
-from .rollout import run_episodes
-from .scores import reference_scores
+from dmgdp_runtime.rollout import run_episodes
+from dmgdp_runtime.scores import reference_scores
 
 CHECKPOINT_NAME = "checkpoint.pt"
 HOLDOUT = 2048  # transitions kept out of training for the diagnostics (at most a tenth of the data)
@@ -156,7 +156,7 @@ class Trainer:
             torch.manual_seed(cfg.seed + step)
             self.agent.eval()
             policy = TorchPolicy(self.agent, self.normalizer, self.info.action_low, self.info.action_high,
-                                 cfg.eval_candidates, cfg.device)
+                                 cfg.candidates, seed=10_000 + step, device=cfg.device)
             ref = reference_scores(self.info.env_id, self.info.ref_min_score, self.info.ref_max_score)
             result = run_episodes(policy, self.info.env_id, cfg.eval_episodes, seed=10_000 + step, ref=ref,
                                   max_episode_steps=self.info.max_episode_steps)

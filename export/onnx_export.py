@@ -25,14 +25,15 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
+from dmgdp_core.agent import select_candidate
 from dmgdp_core.checkpoint import agent_from_checkpoint, atomic_write
 from dmgdp_core.data import DatasetError, Normalizer, load_dataset
 from dmgdp_core.policies import DiffusionPolicy
-from dmgdp_core.rollout import actuated_joint_names
-from dmgdp_core.scores import reference_scores
+from dmgdp_runtime.rollout import actuated_joint_names
+from dmgdp_runtime.scores import reference_scores
 
-from . import contract as C
-from .runtime import action_scale
+from dmgdp_runtime import contract as C
+from dmgdp_runtime.runtime import action_scale
 from .ood_calibration import calibrate
 
 OPSET = 18
@@ -145,7 +146,7 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
             a = g.op("Add", a, g.op("Mul", slots[slot], g.const(sigma)))
     a = g.op("Clip", a, g.const(-1.0), g.const(1.0))
 
-    # Q of every candidate, argmax selection
+    # Q of every candidate, and agent.select_candidate's rule in ONNX ops
     critic = agent.critic_target
     x = g.op("Concat", obs_k, a, axis=1)
     q1 = g.mlp_tail(g.linear(x, _linear_layers(critic.q1)[0]), _linear_layers(critic.q1)[1:])
@@ -200,10 +201,7 @@ def torch_reference(agent, normalizer: Normalizer, action_low, action_high, obs,
     b, k, n1, a_dim = noise.shape
     obs_k = obs_n.repeat_interleave(k, dim=0)
     a = agent.actor.sample(obs_k, as_t(noise).reshape(b * k, n1, a_dim))
-    q = agent.critic_target.q_min(obs_k, a).view(b, k)
-    idx = q.argmax(dim=1)
-    a_sel = a.view(b, k, a_dim)[torch.arange(b), idx]
-    q_sel = q[torch.arange(b), idx]
+    a_sel, q_sel = select_candidate(agent.critic_target.q_min(obs_k, a).view(b, k), a.view(b, k, a_dim))
     if agent.discriminator is not None:
         prev_n = (as_t(prev_obs) - mean) / std
         prev_a = (as_t(prev_act) - center) / half
@@ -228,16 +226,17 @@ def observation_bounds(observations: np.ndarray, margin: float = C.OBS_BOUNDS_MA
     return {"low": (low - margin * span).tolist(), "high": (high + margin * span).tolist()}
 
 
-def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int = 1, verify: bool = False,
+def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int | None = None, verify: bool = False,
                       verify_samples: int = 64, tolerance: float = 1e-5,
                       action_joint_names: list[str] | None = None, calibrate_ood: bool = True) -> dict:
     """Write the ONNX model atomically; with `verify`, compare it with torch first and refuse a mismatch.
     The action joint names default to the simulator's actuated joints (none where it cannot be made).
     With `calibrate_ood` (and the training data at hand), the OOD score is the calibrated one of
-    export/ood_calibration.py; without, it is D itself."""
+    export/ood_calibration.py; without, it is D itself. `candidates` defaults to the checkpoint's K."""
+    agent, payload = agent_from_checkpoint(checkpoint)
+    candidates = agent.config.candidates if candidates is None else candidates
     if candidates < 1:
         raise ExportError(f"candidates must be >= 1, got {candidates}")
-    agent, payload = agent_from_checkpoint(checkpoint)
     info = payload["dataset"]
     joints = list(action_joint_names) if action_joint_names else actuated_joint_names(info.get("env_id"))
     if joints is not None and (len(joints) != agent.act_dim or len(set(joints)) != len(joints) or not all(joints)):

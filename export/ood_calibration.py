@@ -38,8 +38,8 @@ import onnx
 import onnxruntime as ort
 from onnx import helper, numpy_helper
 
-from . import contract as C
-from .runtime import action_scale
+from dmgdp_runtime import contract as C
+from dmgdp_runtime.runtime import action_scale
 
 NODE_PREFIX = "ood_calibration_"  # the transform's nodes: `dmgdp quantize` keeps them fp32
 PAIR_SCORE = "ood_calibration_pair_score"  # the graph's former ood_score (D, or 1), before the transform

@@ -22,9 +22,9 @@ import onnx
 import onnxruntime as ort
 
 from dmgdp_core.checkpoint import atomic_write
-from dmgdp_core.rollout import evaluate_model
+from dmgdp_runtime.rollout import evaluate_model
 
-from . import contract as C
+from dmgdp_runtime import contract as C
 from .onnx_export import ExportError, model_training_data, read_model
 from .ood_calibration import NODE_PREFIX, served_feeds
 

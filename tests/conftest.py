@@ -30,7 +30,7 @@ def no_orphans():
 def datasets_root(tmp_path_factory) -> Path:
     """A MINARI_DATASETS_PATH holding test/hopper/random-v0: random Hopper-v5 episodes (time limit 50),
     with both terminations and truncations."""
-    from dmgdp_core.collect import record_dataset
+    from dmgdp_tools.collect import record_dataset
 
     root = tmp_path_factory.mktemp("minari")
     record_dataset("Hopper-v5", "test/hopper/random-v0", 2000, seed=0, root=root, max_episode_steps=50)

@@ -14,7 +14,7 @@ from dmgdp_core.train import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATASETS = ROOT.parent / "shared" / "datasets"
-DMGDP = [sys.executable, "-m", "dmgdp_core.cli"]
+DMGDP = [sys.executable, "-m", "dmgdp_tools.cli"]
 
 
 def run_cli(*args: str, env_root: Path | None = None, check: bool = True, timeout: float = 600):

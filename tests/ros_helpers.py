@@ -23,8 +23,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from dmgdp_core.dds import wait_for_peer
-from dmgdp_core.processes import DOMAIN_ENV, stop_process
+from dmgdp_runtime.dds import wait_for_peer
+from dmgdp_runtime.processes import DOMAIN_ENV, stop_process
 
 BIN = Path(sys.executable).parent
 DOMAIN_BLOCK = 20  # DDS domains per test process: the probe's, the CLI's, and the tests that pin their own

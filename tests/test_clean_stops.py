@@ -75,7 +75,7 @@ def _alive(pid: int) -> bool:
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 def test_closed_loop_stopped_or_killed_leaves_no_node_behind(hopper_model, datasets_root, tmp_path, sig):
     env = ros_environment({"MINARI_DATASETS_PATH": str(datasets_root), "DMGDP_ROS_DOMAIN_ID": dds_domain(2 + (sig == signal.SIGKILL))})
-    proc = subprocess.Popen([sys.executable, "-m", "dmgdp_core.cli", "closed-loop", "--model", str(hopper_model),
+    proc = subprocess.Popen([sys.executable, "-m", "dmgdp_tools.cli", "closed-loop", "--model", str(hopper_model),
                              "--episodes", "1000", "--mode", "lockstep", "--log-dir", str(tmp_path)],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     episodes = tmp_path / "episodes.jsonl"
@@ -96,10 +96,10 @@ def test_closed_loop_stopped_or_killed_leaves_no_node_behind(hopper_model, datas
 
 def test_a_teardown_that_hangs_still_ends_the_process_with_its_code():
     """Both nodes tear down inside exit_guard: a hung DDS teardown cannot keep a stopped node alive."""
-    hang = ("import time; from dmgdp_core.dds import exit_guard\n"
+    hang = ("import time; from dmgdp_runtime.dds import exit_guard\n"
             "with exit_guard(7, grace_s=0.5):\n    time.sleep(60)\n")
     start = time.monotonic()
     proc = subprocess.run([sys.executable, "-c", hang], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert proc.returncode == 7 and time.monotonic() - start < 20, proc.stderr
-    quick = "from dmgdp_core.dds import exit_guard\nwith exit_guard(7, grace_s=0.5):\n    pass\nprint('done')\n"
+    quick = "from dmgdp_runtime.dds import exit_guard\nwith exit_guard(7, grace_s=0.5):\n    pass\nprint('done')\n"
     assert subprocess.run([sys.executable, "-c", quick], cwd=ROOT, capture_output=True, text=True).stdout == "done\n"

@@ -27,7 +27,7 @@ def trained(datasets_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "dmgdp"
     run_cli("train", "--dataset", "test/hopper/random-v0", "--algo", "dmgdp", "--steps", "600", "--run-dir", str(out),
             "--eval-every", "300", "--eval-episodes", "2", *SMALL, "--set", "log_every=50",
-            "--set", "discount=0.9", "--set", "eval_candidates=4", env_root=datasets_root)
+            "--set", "discount=0.9", "--set", "candidates=4", env_root=datasets_root)
     return out
 
 
@@ -89,7 +89,7 @@ def test_killed_run_resumes_to_the_same_parameters(datasets_root, tmp_path):
 
 
 def test_train_refuses_to_overwrite_and_resume_refuses_other_settings(trained, datasets_root):
-    base = ["train", "--dataset", "test/hopper/random-v0", "--out", str(trained), "--steps", "700", *SMALL]
+    base = ["train", "--dataset", "test/hopper/random-v0", "--run-dir", str(trained), "--steps", "700", *SMALL]
     proc = run_cli(*base, env_root=datasets_root, check=False)
     assert proc.returncode == 2 and "--resume" in proc.stderr
     proc = run_cli(*base, "--resume", "--set", "lam=3.0", env_root=datasets_root, check=False)
@@ -157,24 +157,20 @@ def test_toy_figures_by_hand():
     assert f.center_coverage == 1.0  # the one high-reward data action has a sample next to it
 
 
-def test_renamed_flags_keep_their_old_names_with_a_warning(capsys):
-    from dmgdp_core.cli import build_parser
+def test_the_retired_flag_names_are_refused_and_k_defaults_to_the_checkpoints(capsys):
+    from dmgdp_tools.cli import build_parser
 
     parser = build_parser()
-    cases = [(["train", "--dataset", "d", "--out", "r"], "out", "r", "--out is now --run-dir"),
-             (["toy", "--out", "t"], "out", "t", "--out is now --out-dir"),
-             (["sweep", "cfg", "--out", "s"], "out", "s", "--out is now --sweep-dir"),
-             (["report", "s", "--out", "o"], "out", "o", "--out is now --out-dir"),
-             (["collect", "--env", "E", "--dataset-id", "x/y/z-v0", "--steps", "9"], "transitions", 9,
-              "--steps is now --transitions"),
-             (["closed-loop", "--model", "m.onnx", "--json"], "model", "m.onnx", "--json is not needed")]
-    for argv, dest, value, warning in cases:
-        assert getattr(parser.parse_args(argv), dest) == value
-        assert warning in capsys.readouterr().err
+    for argv in (["train", "--dataset", "d", "--out", "r"], ["toy", "--out", "t"], ["sweep", "cfg", "--out", "s"],
+                 ["report", "s", "--out", "o"], ["collect", "--env", "E", "--dataset-id", "x/y/z-v0", "--steps", "9"],
+                 ["closed-loop", "--model", "m.onnx", "--json"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv)
+        err = capsys.readouterr().err
+        assert "unrecognized arguments" in err or "arguments are required" in err, err
     assert parser.parse_args(["train", "--dataset", "d", "--run-dir", "r"]).out == "r"
-    assert capsys.readouterr().err == ""  # the new names are quiet
     eval_args, export_args = parser.parse_args(["eval", "m.onnx"]), parser.parse_args(["export", "c.pt", "--out", "m"])
-    assert eval_args.candidates == export_args.candidates == 50 and eval_args.seed == 0
+    assert eval_args.candidates is None and export_args.candidates is None and eval_args.seed == 0
 
 
 def test_a_restart_without_a_checkpoint_drops_the_killed_attempts_rows(tmp_path):

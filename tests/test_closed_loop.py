@@ -128,7 +128,7 @@ def _pids_with(text: str) -> list[int]:
 def test_a_killed_policy_node_fails_the_run_clearly_and_leaves_no_orphans(cheetah_model, tmp_path):
     log_dir = tmp_path / "logs"
     env = ros_environment({"DMGDP_ROS_DOMAIN_ID": dds_domain(4)})
-    cli = subprocess.Popen([sys.executable, "-m", "dmgdp_core.cli", "closed-loop", "--model", str(cheetah_model),
+    cli = subprocess.Popen([sys.executable, "-m", "dmgdp_tools.cli", "closed-loop", "--model", str(cheetah_model),
                             "--episodes", "20", "--action-timeout", "1.0", "--log-dir", str(log_dir)],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
     try:

@@ -9,7 +9,7 @@ import pytest
 
 from dmgdp_core.data import Normalizer
 from dmgdp_core.checkpoint import agent_from_checkpoint
-from export import contract as C
+from dmgdp_runtime import contract as C
 from export.onnx_export import ExportError, export_checkpoint, torch_reference
 from tests.helpers import run_cli, train_tiny
 
@@ -83,7 +83,7 @@ def test_metadata_says_how_the_model_was_made(checkpoint, tmp_path):
 
 
 def test_action_joint_names_come_from_the_simulator_or_the_caller(checkpoint, tmp_path):
-    from dmgdp_core.rollout import actuated_joint_names
+    from dmgdp_runtime.rollout import actuated_joint_names
 
     assert actuated_joint_names("HalfCheetah-v5") == ["bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"]
     assert actuated_joint_names("NoSuchEnv-v0") is None

@@ -11,7 +11,7 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from std_srvs.srv import SetBool  # noqa: E402
 
-from export.runtime import PolicyRuntime  # noqa: E402
+from dmgdp_runtime.runtime import PolicyRuntime  # noqa: E402
 from tests.ros_helpers import NodeProcess, Probe, _call, call_trigger, params, spin_until  # noqa: E402
 
 ROBOTS = ["r0", "r1", "r2"]
@@ -136,7 +136,7 @@ class _CapacityOf:
 
 
 def test_the_highest_rate_is_searched_up_from_a_rate_that_holds_and_down_from_one_that_does_not():
-    from dmgdp_core.bench_fleet import _highest_rate
+    from dmgdp_tools.bench_fleet import _highest_rate
 
     up = _CapacityOf(450.0)
     assert _highest_rate(up, 50.0, holds=True, seconds=1.0) == 400.0 and up.tried == [100.0, 200.0, 400.0, 800.0]

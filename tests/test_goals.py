@@ -12,9 +12,9 @@ import pytest
 gym = pytest.importorskip("gymnasium")
 pytest.importorskip("gymnasium_robotics")
 
-from dmgdp_core.goals import WaypointController, flatten, observation_parts, register_envs  # noqa: E402
-from export import contract as C  # noqa: E402
-from export.runtime import ModelError, PolicyRuntime  # noqa: E402
+from dmgdp_runtime.goals import WaypointController, flatten, observation_parts, register_envs  # noqa: E402
+from dmgdp_runtime import contract as C  # noqa: E402
+from dmgdp_runtime.runtime import ModelError, PolicyRuntime  # noqa: E402
 from tests.helpers import SMALL, run_cli  # noqa: E402
 
 

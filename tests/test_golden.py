@@ -18,7 +18,7 @@ from dmgdp_core.bench import synthetic_transitions
 from dmgdp_core.config import TrainConfig
 from dmgdp_core.data import Normalizer
 from dmgdp_core.replay import ReplayBuffer
-from export import contract as C
+from dmgdp_runtime import contract as C
 
 GOLDEN = Path(__file__).parent / "golden" / "update_and_export.json"
 UPDATE = os.environ.get("DMGDP_UPDATE_GOLDEN") == "1"

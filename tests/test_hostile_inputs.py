@@ -9,9 +9,9 @@ import numpy as np
 import onnx
 import pytest
 
-from export import contract as C
+from dmgdp_runtime import contract as C
 from export.onnx_export import export_checkpoint, observation_bounds
-from export.runtime import ModelError, OutOfBoundsObservation, PolicyRuntime
+from dmgdp_runtime.runtime import ModelError, OutOfBoundsObservation, PolicyRuntime
 from tests.helpers import ROOT, run_cli, train_tiny
 
 OBS_DIM = 7

@@ -97,7 +97,7 @@ def test_policy_info_matches_each_action_to_its_stamped_observation(start, node_
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
 
-    from export.runtime import PolicyRuntime
+    from dmgdp_runtime.runtime import PolicyRuntime
 
     joints = [f"joint{i}" for i in range(7)]
     node, probe = start(joint_state=True, model_path=node_models["k1"], observation_type="joint_state",
@@ -167,7 +167,7 @@ def test_an_observation_assembled_from_joint_states_and_odometry(ros, node_env, 
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from export.runtime import PolicyRuntime
+    from dmgdp_runtime.runtime import PolicyRuntime
 
     sources = ["/joints sensor_msgs/JointState position[b,a] velocity[a,b]",
                "/odom nav_msgs/Odometry pose.pose.position.z twist.twist.linear.x twist.twist.angular.z"]

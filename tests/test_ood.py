@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from dmgdp_core.scores import auroc
+from dmgdp_runtime.scores import auroc
 from tests.helpers import run_cli
 
 

@@ -9,7 +9,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 
-from export import contract as C
+from dmgdp_runtime import contract as C
 from export.ood_calibration import (NODE_PREFIX, PAIR_SCORE, DistanceTerm, StateDistance, Tail, fit_calibration,
                                     served_feeds)
 from export.onnx_export import ExportError, calibrate_ood_score, model_training_data, read_model

@@ -17,7 +17,7 @@ rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from export.runtime import PolicyRuntime  # noqa: E402
+from dmgdp_runtime.runtime import PolicyRuntime  # noqa: E402
 from tests.helpers import ROOT  # noqa: E402
 from tests.ros_helpers import (NodeProcess, call_enable, call_trigger, get_parameter, load_model,  # noqa: E402
                                params, set_parameters)
@@ -291,13 +291,15 @@ def test_package_xml_passes_catkin_pkg_validation(package):
     assert f"$base/lib/{package}" in (ROOT / package / "setup.cfg").read_text()
 
 
-def test_the_example_params_file_lists_every_parameter_with_its_declared_type():
+def test_the_example_params_file_lists_every_parameter_with_its_default():
+    """The parameters YAML is the schema's: every parameter, each at its default (the model path aside)."""
     import yaml
 
-    from dmgdp_ros.policy_node import PARAMETERS, _typed
+    from dmgdp_runtime.node_params import PolicyNodeParameters, typed
 
-    values = yaml.safe_load((ROOT / "dmgdp_ros" / "config" / "policy_node.yaml").read_text())
-    values = values["/**"]["ros__parameters"]
-    assert set(values) == set(PARAMETERS)
+    values = yaml.safe_load((ROOT / "dmgdp_ros" / "config" / "policy_node.yaml").read_text())["/**"]["ros__parameters"]
+    names = [f.name for f in PolicyNodeParameters.fields()]
+    assert sorted(values) == sorted(names)
     for name, value in values.items():
-        _typed(name, value, PARAMETERS[name][1])  # raises on a value of the wrong type
+        if name != "model_path":
+            assert typed(name, value) == PolicyNodeParameters.default(name), name

@@ -7,11 +7,11 @@ import numpy as np
 import onnx
 import pytest
 
-from export import contract as C
+from dmgdp_runtime import contract as C
 from export.onnx_export import ExportError
 from export.ood_calibration import NODE_PREFIX
 from export.quantize import quantize_model
-from export.runtime import PolicyRuntime
+from dmgdp_runtime.runtime import PolicyRuntime
 from tests.helpers import run_cli
 
 

@@ -10,9 +10,9 @@ import pytest
 pytest.importorskip("rclpy")
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
 
-from dmgdp_core import transition_msg  # noqa: E402
-from dmgdp_core.bag import BagError, episodes_from_transitions, read_transitions  # noqa: E402
-from dmgdp_core.transition_msg import Transition, TransitionFormatError  # noqa: E402
+from dmgdp_runtime import transition_msg  # noqa: E402
+from dmgdp_tools.bag import BagError, episodes_from_transitions, read_transitions  # noqa: E402
+from dmgdp_runtime.transition_msg import Transition, TransitionFormatError  # noqa: E402
 from tests.helpers import SMALL, run_cli  # noqa: E402
 
 
@@ -59,7 +59,7 @@ def test_a_directory_that_is_no_bag_is_refused(tmp_path):
 def test_the_recording_starts_only_once_the_node_counts_the_recorder_among_its_readers():
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-    from dmgdp_core.closed_loop import _node_sends_to_recorder
+    from dmgdp_tools.closed_loop import _node_sends_to_recorder
 
     def diagnostics(**values):
         return DiagnosticArray(status=[DiagnosticStatus(values=[KeyValue(key=k, value=v) for k, v in values.items()])])

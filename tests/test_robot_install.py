@@ -46,7 +46,7 @@ def test_serving_commands_run_without_torch(no_torch, hopper_model, tmp_path):
     assert bench["lockstep_returns_equal"]
     ood = _json_last(no_torch("bench", "ood", "--model", model, "--episodes", "1"))
     assert {"auroc_noise", "auroc_random_policy", "auroc_shuffled", "false_alarm_rate"} <= set(ood)
-    proc = no_torch("collect", "--env", "Hopper-v5", "--dataset-id", "robot/hopper/policy-v0", "--steps", "60",
+    proc = no_torch("collect", "--env", "Hopper-v5", "--dataset-id", "robot/hopper/policy-v0", "--transitions", "60",
                     "--model", model, "--max-episode-steps", "30", "--root", str(tmp_path / "data"))
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "data" / "robot" / "hopper" / "policy-v0").is_dir()

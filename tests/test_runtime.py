@@ -7,9 +7,9 @@ import numpy as np
 import onnx
 import pytest
 
-from export import contract as C
+from dmgdp_runtime import contract as C
 from export.onnx_export import export_checkpoint
-from export.runtime import ModelError, ObservationError, PolicyRuntime
+from dmgdp_runtime.runtime import ModelError, ObservationError, PolicyRuntime
 from tests.helpers import ROOT, train_tiny
 
 
@@ -36,7 +36,7 @@ def test_same_seed_same_actions_and_bounds_respected(model):
 
 
 def test_runtime_never_imports_torch(model):
-    code = ("import sys, numpy as np; from export.runtime import PolicyRuntime; "
+    code = ("import sys, numpy as np; from dmgdp_runtime.runtime import PolicyRuntime; "
             f"p = PolicyRuntime({str(model)!r}, seed=0); p.act(np.zeros(7)); "
             "assert 'torch' not in sys.modules, 'torch was imported'; print('ok')")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
@@ -112,7 +112,7 @@ def test_action_joint_names_are_checked_and_compared(model, tmp_path):
 
 
 def test_streams_served_in_one_batch_act_as_if_each_were_served_alone(model):
-    from export.runtime import PolicyStream
+    from dmgdp_runtime.runtime import PolicyStream
 
     runtime = PolicyRuntime(model)
     rng = np.random.default_rng(0)

@@ -9,12 +9,12 @@ import time
 import pytest
 import yaml
 
-from dmgdp_core.sweep import SweepConfig, trial_name
+from dmgdp_tools.sweep import SweepConfig, trial_name
 from tests.helpers import DMGDP, ROOT, run_cli
 
 TINY = {"name": "tiny", "datasets": ["test/hopper/random-v0"], "algos": ["dmgdp", "dql"], "seeds": [0], "steps": 40,
         "set": {"hidden_dim": 32, "disc_hidden": [32, 32], "batch_size": 64, "eval_every": 20, "eval_episodes": 1,
-                "eval_candidates": 2, "checkpoint_every": 10, "log_every": 10}}
+                "candidates": 2, "checkpoint_every": 10, "log_every": 10}}
 
 
 def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
@@ -30,7 +30,7 @@ def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
     assert set(comparison.seeds).isdisjoint({0}), "the comparison reports on fresh seeds, not the tuning seed"
     # seeds before columns: a worker taking trials in order finishes (dmgdp, dql) pairs first
     assert [(p["seed"], p["algo"]) for p in comparison.trials()[:4]] == [(1, "dmgdp"), (1, "dql"), (2, "dmgdp"), (2, "dql")]
-    from dmgdp_core.sweep import shipped_sweeps
+    from dmgdp_tools.sweep import shipped_sweeps
 
     for name in shipped_sweeps():
         SweepConfig.load(name).validate()  # every shipped config names only known algorithms and fields
@@ -147,7 +147,7 @@ def test_sequential_workers_pass_by_a_trial_another_worker_has_claimed(datasets_
 
 
 def test_a_dataset_folder_named_relative_to_the_sweep_is_located_for_ray_trials(tmp_path, monkeypatch):
-    from dmgdp_core.sweep import located
+    from dmgdp_tools.sweep import located
 
     (tmp_path / "runs/datasets/maze/umaze-v0").mkdir(parents=True)
     monkeypatch.chdir(tmp_path)
@@ -159,14 +159,14 @@ def test_a_dataset_folder_named_relative_to_the_sweep_is_located_for_ray_trials(
 
 
 def test_the_report_gives_the_success_rate_of_goal_reaching_runs(tmp_path):
-    from dmgdp_core.report import write_report
+    from dmgdp_tools.report import write_report
 
     sweep = tmp_path / "sweep"
     for algo, seed, finals in (("dql", 1, (20.0, 0.6)), ("dql", 2, (30.0, 0.8)), ("bc", 1, (10.0, 0.5))):
         run = sweep / "runs" / f"maze__{algo}__seed{seed}"
         run.mkdir(parents=True)
         config = {"dataset": "pointmaze/umaze-v0", "algo": algo, "seed": seed, "lam": 1.0, "steps": 100,
-                  "eval_episodes": 20, "eval_candidates": 50}
+                  "eval_episodes": 20, "candidates": 50}
         (run / "config.json").write_text(json.dumps(config))
         (run / "eval.csv").write_text("step,eval/return_mean,eval/return_std,eval/normalized_score,eval/success_rate\n"
                                       f"50,1,0,5.0,0.1\n100,1,0,{finals[0]},{finals[1]}\n")

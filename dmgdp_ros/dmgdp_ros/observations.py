@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-OBSERVATION_TYPES = ("float64_multi_array", "joint_state")
 JOINT_STATE_FIELDS = ("position", "velocity", "effort")
 
 

@@ -24,8 +24,9 @@ from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from dmgdp_core.dds import WARN_EVERY_S, keep_last_qos
-from export.runtime import NonFiniteObservation, ObservationError, OutOfBoundsObservation, PolicyStream
+from dmgdp_runtime.dds import WARN_EVERY_S, keep_last_qos
+from dmgdp_runtime.node_params import MAX_RATE_HZ
+from dmgdp_runtime.runtime import NonFiniteObservation, ObservationError, OutOfBoundsObservation, PolicyStream
 
 from .observations import MalformedObservation
 from .safety import safe_action
@@ -35,9 +36,6 @@ SOURCE_MESSAGES = {"sensor_msgs/JointState": JointState, "nav_msgs/Odometry": Od
                    "std_msgs/Float64MultiArray": Float64MultiArray}
 LATENCY_WINDOW = 1000  # inferences kept for the p50 / p99 in diagnostics
 RATE_SMOOTHING = 0.1  # event mode: the command period is an average of observation intervals
-MAX_RATE_HZ = 10_000.0
-
-
 NOT_ACTIVE = "not active: activate the node first"  # ~/enable's answer before activation
 
 
@@ -67,12 +65,12 @@ class Robot:
     # ------------------------------------------------------------------ set-up
     def create_entities(self, observation_qos, events) -> None:
         node, p = self.node, self.p
-        action_type = JointTrajectory if p["action_type"] == "joint_trajectory" else Float64MultiArray
+        action_type = JointTrajectory if p.action_type == "joint_trajectory" else Float64MultiArray
         self.action_pub = node.create_publisher(
-            action_type, self.topic(p["action_topic"]), keep_last_qos(p["action_qos"], p["qos_depth"], "action_qos"),
+            action_type, self.topic(p.action_topic), keep_last_qos(p.action_qos, p.qos_depth, "action_qos"),
             event_callbacks=PublisherEventCallbacks(incompatible_qos=node.on_incompatible_qos("action")))
-        self.info_pub = (node.create_publisher(DiagnosticArray, self.private("policy_info"), p["qos_depth"])
-                         if p["publish_info"] else None)
+        self.info_pub = (node.create_publisher(DiagnosticArray, self.private("policy_info"), p.qos_depth)
+                         if p.publish_info else None)
         observation_events = SubscriptionEventCallbacks(incompatible_qos=events)
         if self.assembler is not None:
             subscriptions = [node.create_subscription(SOURCE_MESSAGES[source.type_name], self.topic(source.topic),
@@ -80,12 +78,12 @@ class Robot:
                                                       event_callbacks=observation_events)
                              for i, source in enumerate(self.assembler.sources)]
         else:
-            msg_type = JointState if p["observation_type"] == "joint_state" else Float64MultiArray
-            subscriptions = [node.create_subscription(msg_type, self.topic(p["observation_topic"]),
+            msg_type = JointState if p.observation_type == "joint_state" else Float64MultiArray
+            subscriptions = [node.create_subscription(msg_type, self.topic(p.observation_topic),
                                                       self.on_observation, observation_qos,
                                                       event_callbacks=observation_events)]
-        if p["goal_topic"]:  # before the observations: a goal and an observation that are both ready go in order
-            subscriptions.insert(0, node.create_subscription(Float64MultiArray, self.topic(p["goal_topic"]),
+        if p.goal_topic:  # before the observations: a goal and an observation that are both ready go in order
+            subscriptions.insert(0, node.create_subscription(Float64MultiArray, self.topic(p.goal_topic),
                                                              self.on_goal, observation_qos,
                                                              event_callbacks=observation_events))
         self.entities = [self.action_pub, *subscriptions, *([self.info_pub] if self.info_pub else []),
@@ -178,11 +176,11 @@ class Robot:
             self.latest_sequence = self.counters["received"]
             if self.stale:
                 self.stale = False
-                if self.p["auto_resume"]:
+                if self.p.auto_resume:
                     self.armed = True
                 self.node.get_logger().info(f"{self.name or 'observations'}: observations resumed"
                                             + ("" if self.armed else ": disarmed until ~/enable"))
-        if self.p["mode"] == "event" and self.serving():
+        if self.p.mode == "event" and self.serving():
             self.node.request_inference(self)
 
     def serving(self) -> bool:
@@ -226,14 +224,14 @@ class Robot:
 
     def command_period_s(self) -> float:
         """How often the safe action repeats: the timer's period, or the observed input period (event mode)."""
-        if self.p["mode"] == "timer":
-            return 1.0 / self.p["rate_hz"]
-        period = self.period_s or self.p["observation_timeout_s"] / 5.0
-        return float(np.clip(period, 1.0 / MAX_RATE_HZ, self.p["observation_timeout_s"]))
+        if self.p.mode == "timer":
+            return 1.0 / self.p.rate_hz
+        period = self.period_s or self.p.observation_timeout_s / 5.0
+        return float(np.clip(period, 1.0 / MAX_RATE_HZ, self.p.observation_timeout_s))
 
     def safe_action(self) -> np.ndarray:
         measured = getattr(self.read, "measured_positions", None)
-        return safe_action(self.p["on_timeout"], self.node.limits, self.last_action, measured)
+        return safe_action(self.p.on_timeout, self.node.limits, self.last_action, measured)
 
     def publish(self, action: np.ndarray, safe: bool = True) -> None:
         """Called with the lock held."""
@@ -241,7 +239,7 @@ class Robot:
         self.last_action, self.last_action_time = action, time.monotonic()
         if safe:
             self.counters["safe_actions"] += 1
-        if self.p["action_type"] == "joint_trajectory":
+        if self.p.action_type == "joint_trajectory":
             # one point, reached one command period from now (a zero header stamp: start at once); the
             # controller's cmd_timeout then stops the joints if no newer command follows
             period = Duration(nanoseconds=int(self.command_period_s() * 1e9)).to_msg()
@@ -271,9 +269,9 @@ class Robot:
         if self.last_obs_time is None and not self.holding:
             return
         age_s = now - self.last_obs_time if self.last_obs_time is not None else 0.0
-        if not self.stale and self.last_obs_time is not None and age_s > self.p["observation_timeout_s"]:
+        if not self.stale and self.last_obs_time is not None and age_s > self.p.observation_timeout_s:
             self.stale, self.holding = True, True
-            if not self.p["auto_resume"]:
+            if not self.p.auto_resume:
                 self.armed = False
             self.counters["timeouts"] += 1
             self.stream.reset()  # the next observation starts a new stream for the OOD pair
@@ -281,7 +279,7 @@ class Robot:
             self.node.get_logger().warning(
                 f"{self.name + ': ' if self.name else ''}no valid observation for {age_s:.2f} s: repeating the safe "
                 f"action ({self.p['on_timeout']}) "
-                + ("until observations return" if self.p["auto_resume"] else "until ~/enable arms the node"))
+                + ("until observations return" if self.p.auto_resume else "until ~/enable arms the node"))
         elif self.holding and self.last_action_time is not None and \
                 now - self.last_action_time >= self.command_period_s():
             self.publish(self.safe_action())

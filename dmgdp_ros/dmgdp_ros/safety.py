@@ -8,7 +8,6 @@ import numpy as np
 # zero: velocity or effort interfaces (a zero command stops the joint);
 # hold_measured: position interfaces (the joints' measured positions, from the JointState input);
 # hold_last: the last action sent (for an interface where repeating it is what stands still).
-SAFE_ACTIONS = ("zero", "hold_last", "hold_measured")
 
 
 class CommandLimits:
@@ -50,7 +49,7 @@ class CommandLimits:
 
 def safe_action(kind: str, limits: CommandLimits, last_action: np.ndarray | None,
                 measured_positions: np.ndarray | None) -> np.ndarray:
-    """The safe action of `kind` (SAFE_ACTIONS), inside the limits. Without what it needs (no action sent
+    """The safe action of `kind` (node_params.SAFE_ACTIONS), inside the limits. Without what it needs (no action sent
     yet, no joint positions seen yet) a hold falls back to zero."""
     if kind == "hold_last" and last_action is not None:
         return limits.clip(last_action)

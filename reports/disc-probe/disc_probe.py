@@ -31,7 +31,7 @@ from dmgdp_core import losses
 from dmgdp_core.checkpoint import agent_from_checkpoint
 from dmgdp_core.data import Normalizer, load_dataset
 from dmgdp_core.replay import ReplayBuffer
-from dmgdp_core.scores import auroc
+from dmgdp_runtime.scores import auroc
 
 SIGMAS = (0.05, 0.1, 0.2, 0.4)
 

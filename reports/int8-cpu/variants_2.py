@@ -7,8 +7,8 @@ from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantTy
 from export.quantize import action_difference
 from export.ood_calibration import served_feeds as calibration_feeds
 from export.onnx_export import read_model, model_training_data
-from export.runtime import PolicyRuntime
-from dmgdp_core.rollout import evaluate_model
+from dmgdp_runtime.runtime import PolicyRuntime
+from dmgdp_runtime.rollout import evaluate_model
 src = Path("models/halfcheetah-medium-dmgdp.onnx")
 proto, meta = read_model(src)
 for i, n in enumerate(proto.graph.node): n.name = f"{n.op_type}_{i}"

@@ -1,5 +1,5 @@
 import time, sys, numpy as np, onnxruntime as ort, openvino as ov
-from export import contract as C
+from dmgdp_runtime import contract as C
 path = sys.argv[1]
 rng = np.random.default_rng(0)
 def feeds():

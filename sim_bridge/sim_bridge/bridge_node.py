@@ -38,10 +38,10 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 
-from dmgdp_core import transition_msg
-from dmgdp_core.dds import WARN_EVERY_S, exit_guard, keep_last_qos, spin_until, wait_for_peer
-from dmgdp_core.goals import DESIRED_GOAL, flatten, observation_parts, register_envs, space_sizes
-from dmgdp_core.scores import normalized_score, reference_scores
+from dmgdp_runtime import transition_msg
+from dmgdp_runtime.dds import WARN_EVERY_S, exit_guard, keep_last_qos, spin_until, wait_for_peer
+from dmgdp_runtime.goals import DESIRED_GOAL, flatten, observation_parts, register_envs, space_sizes
+from dmgdp_runtime.scores import normalized_score, reference_scores
 
 MODES = ("lockstep", "realtime")
 
@@ -73,7 +73,7 @@ PARAMETERS = {
     "goal_topic": ("", "goal-reaching envs: publish the desired goal (std_msgs/Float64MultiArray) here before each "
                        "observation, which then lacks it; empty: the goal stays in the observation"),
     "transition_topic": ("", "publish every step (observation, action, reward, terminated, truncated, next "
-                             "observation: dmgdp_core.transition_msg) here, for recording; waits for a "
+                             "observation: dmgdp_runtime.transition_msg) here, for recording; waits for a "
                              "subscriber before the first episode. Empty: none"),
 }
 TRANSITION_DEPTH = 1000  # reliable, kept for a recorder that reads slower than the simulation for a while

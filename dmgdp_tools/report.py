@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .plots import pyplot
+from dmgdp_core.plots import pyplot
 from .sweep import SESSIONS
 
 
@@ -133,7 +133,7 @@ def _setup_line(sweep: dict, runs: list[dict]) -> str:
     config = runs[0]["config"]
     fixed = ", ".join(f"{k}={v}" for k, v in sorted(sweep.get("set", {}).items()))
     return (f"Each trial: {config['steps']} gradient steps, then {config['eval_episodes']} evaluation episodes with "
-            f"K = {config['eval_candidates']} candidate actions; seeds {sweep.get('seeds', sorted({r['seed'] for r in runs}))}"
+            f"K = {config.get('candidates', config.get('eval_candidates'))} candidate actions; seeds {sweep.get('seeds', sorted({r['seed'] for r in runs}))}"
             + (f"; grid {sweep['grid']}" if sweep.get("grid") else "") + (f"; fixed {fixed}" if fixed else "")
             + ". Every other setting is the `TrainConfig` preset of the dataset (each run's config.json).")
 

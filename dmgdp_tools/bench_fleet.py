@@ -23,10 +23,11 @@ import rclpy
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
-from export.runtime import PolicyRuntime
+from dmgdp_runtime.runtime import PolicyRuntime
 
-from .dds import peer_connected, spin_until
-from .processes import loopback_ros_env, stop_process
+from dmgdp_runtime.dds import peer_connected, spin_until
+from dmgdp_runtime.node_params import ros_args
+from dmgdp_runtime.processes import loopback_ros_env, stop_process
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATE_LIMIT = 0.001  # "holds the load": fewer late ticks than this fraction
@@ -128,10 +129,11 @@ def bench_fleet(model: str | Path, robots: int, rate_hz: float, seconds: float =
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     names = [f"r{i}" for i in range(robots)]
     observation = PolicyRuntime(model).reference_observation().astype(np.float64)
-    node = [str(Path(sys.executable).parent / "policy_node"), "--ros-args", "-p", f"model_path:={model}",
-            "-p", "observation_timeout_s:=3600.0"]
-    setups = {"fleet": [node + ["-p", f"robots:=[{','.join(names)}]", "-p", f"threads:={fleet_threads}"]],
-              "single": [node + ["-r", f"__ns:=/{n}"] for n in names]}
+    node = [str(Path(sys.executable).parent / "policy_node")]
+    setups = {"fleet": [node + ros_args(model_path=str(model), observation_timeout_s=3600.0, robots=names,
+                                        threads=fleet_threads)],
+              "single": [node + ros_args(model_path=str(model), observation_timeout_s=3600.0) + ["-r", f"__ns:=/{n}"]
+                         for n in names]}
     rclpy.init()
     fleet = _Fleet(names, observation)
     result = {"model": str(model), "robots": robots, "rate_hz": rate_hz, "seconds": seconds,

@@ -11,11 +11,11 @@ from typing import Callable
 
 import numpy as np
 
-from export.runtime import PolicyRuntime
+from dmgdp_runtime.runtime import PolicyRuntime
 
-from .goals import WaypointController, is_goal_env, register_envs
-from .rollout import OnnxPolicy
-from .scores import normalized_score, reference_scores
+from dmgdp_runtime.goals import WaypointController, is_goal_env, register_envs
+from dmgdp_runtime.rollout import OnnxPolicy
+from dmgdp_runtime.scores import normalized_score, reference_scores
 
 
 @contextmanager

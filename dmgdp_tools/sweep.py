@@ -36,14 +36,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .config import ALGORITHMS, TrainConfig
+from dmgdp_core.config import ALGORITHMS, TrainConfig
 
 SHIPPED = Path(__file__).parent / "sweeps"
 SESSIONS = "sessions.jsonl"
 
 
 def shipped_sweeps() -> list[str]:
-    """The names of the configs in dmgdp_core/sweeps/."""
+    """The names of the configs in dmgdp_tools/sweeps/."""
     return sorted(p.stem for p in SHIPPED.glob("*.yaml"))
 
 
@@ -63,7 +63,7 @@ class SweepConfig:
 
     @classmethod
     def load(cls, path_or_name: str | os.PathLike) -> "SweepConfig":
-        """A YAML file, or the name of a shipped config (dmgdp_core/sweeps/NAME.yaml)."""
+        """A YAML file, or the name of a shipped config (dmgdp_tools/sweeps/NAME.yaml)."""
         import yaml  # pyyaml, the [train] extra: the CLI imports this module to list the shipped configs
 
         path = Path(path_or_name)
@@ -132,7 +132,7 @@ def located(point: dict[str, Any]) -> dict[str, Any]:
 def train_trial(point: dict[str, Any], sweep_dir: str, steps: int, fixed: dict[str, Any],
                 report=None) -> dict:
     """One grid point, resumable: the body of a Ray trial (also callable without Ray)."""
-    from .train import CHECKPOINT_NAME, Trainer  # torch
+    from dmgdp_core.train import CHECKPOINT_NAME, Trainer  # torch
 
     out = Path(sweep_dir) / "runs" / trial_name(point)
     overrides = {**fixed, **point.get("variant", {}), **point["hparams"], "seed": point["seed"], "steps": steps}
@@ -163,7 +163,7 @@ def check_datasets(config: SweepConfig) -> None:
     """On a local Ray the trials see this machine's datasets: a missing one fails here, once, with
     the loader's message, instead of every trial failing twice. (A cluster's nodes may hold data the
     driver does not, so there the trials report it.)"""
-    from .data import open_dataset  # torch
+    from dmgdp_core.data import open_dataset  # torch
 
     for dataset in config.datasets:
         open_dataset(dataset)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from export.runtime import PolicyRuntime
+from .runtime import PolicyRuntime
 
 from .goals import flatten, observation_parts, register_envs, space_sizes
 from .scores import normalized_score

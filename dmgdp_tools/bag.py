@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import transition_msg
-from .scores import normalized_score, reference_scores
+from dmgdp_runtime import transition_msg
+from dmgdp_runtime.scores import normalized_score, reference_scores
 
 TRANSITION_TYPE = "std_msgs/msg/Float64MultiArray"
 # custom_data keys in the bag's metadata.yaml: how the run was made

@@ -18,9 +18,9 @@ import json
 
 import numpy as np
 
-from export.runtime import PolicyRuntime
+from dmgdp_runtime.runtime import PolicyRuntime
 
-from .scores import auroc
+from dmgdp_runtime.scores import auroc
 
 
 def _roll_out(env, runtime, policy_actions: bool, seed: int, rng: np.random.Generator):
@@ -51,7 +51,7 @@ def bench_ood(model: str, episodes: int = 3, seed: int = 0, env_id: str | None =
               max_episode_steps: int | None = None) -> dict:
     import gymnasium as gym  # the [sim] extra
 
-    from .data import load_dataset  # the [sim] extra (minari): the training data's spread
+    from dmgdp_core.data import load_dataset  # the [sim] extra (minari): the training data's spread
 
     runtime = PolicyRuntime(model, seed=seed, out_of_bounds="allow")  # the score itself, bounds included
     env_id = env_id or runtime.env_id

@@ -2,7 +2,7 @@
 
 Every figure comes from one run on one machine: an echo node (subscribe, republish the same data)
 is the floor that DDS and rclpy set; the policy node adds validation, inference and publishing.
-Run as `python -m dmgdp_core.bench_ros echo` this module is that echo node.
+Run as `python -m dmgdp_tools.bench_ros echo` this module is that echo node.
 """
 
 from __future__ import annotations
@@ -23,10 +23,11 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray
 
-from export.runtime import PolicyRuntime
+from dmgdp_runtime.runtime import PolicyRuntime
 
-from .dds import wait_for_peer
-from .processes import loopback_ros_env, stop_process
+from dmgdp_runtime.dds import wait_for_peer
+from dmgdp_runtime.node_params import ros_args
+from dmgdp_runtime.processes import loopback_ros_env, stop_process
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -159,12 +160,12 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     bin_dir = Path(sys.executable).parent
     observation = PolicyRuntime(model).reference_observation().astype(np.float64)  # inside the model's bounds
-    node_cmd = [str(bin_dir / "policy_node"), "--ros-args", "-p", f"model_path:={model}"]
+    node_cmd = [str(bin_dir / "policy_node"), *ros_args(model_path=str(model))]
     rclpy.init()
     driver = _Driver()
     result = {"model": str(model), "requests": count}
     try:
-        echo = [sys.executable, "-m", "dmgdp_core.bench_ros", "echo"]
+        echo = [sys.executable, "-m", "dmgdp_tools.bench_ros", "echo"]
         for name, command in (("echo", echo), ("echo_events", echo + ["events"]), ("rtt", node_cmd)):
             proc = _start(command, env)
             try:
@@ -182,8 +183,8 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
             finally:
                 stop_process(proc)
             driver.arrivals.clear()
-        proc = _start(node_cmd + ["-p", "mode:=timer", "-p", f"rate_hz:={timer_hz}",
-                                  "-p", "observation_timeout_s:=3600.0"], env)
+        proc = _start([str(bin_dir / "policy_node"), *ros_args(model_path=str(model), mode="timer", rate_hz=timer_hz,
+                                                               observation_timeout_s=3600.0)], env)
         try:
             driver.wait_for_peer()
             periods = np.diff(driver.listen(observation, timer_cycles)) * 1e6

@@ -20,11 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from export.runtime import PolicyRuntime
+from dmgdp_runtime.runtime import PolicyRuntime
 
 from .bag import META_ENV_ID, META_MODEL_SHA256, META_SEED, META_TRANSITION_TOPIC, BagRecorder
-from .processes import loopback_ros_env, start_child, stop_process
-from .rollout import evaluate_model
+from dmgdp_runtime.node_params import ros_args
+from dmgdp_runtime.processes import loopback_ros_env, start_child, stop_process
+from dmgdp_runtime.rollout import evaluate_model
 
 BIN = Path(sys.executable).parent
 TRANSITION_TOPIC = "/transition"
@@ -101,16 +102,18 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
     env = loopback_ros_env()
     env.setdefault("MUJOCO_GL", "egl")  # offscreen rendering for --record (no display needed)
     ref = list(runtime.ref_scores) if runtime.ref_scores else [0.0]
-    node_cmd = [str(BIN / "policy_node"), "--ros-args", "-p", f"model_path:={Path(model).resolve()}",
-                "-p", f"seed:={seed}", "-p", "qos_depth:=1",
-                # lockstep pauses between episodes must not look like a dead robot
-                "-p", f"observation_timeout_s:={max(2.0 * action_timeout_s, 1.0)}"]
+    goal_topic = "goal" if runtime.observation_parts else ""  # a goal-reaching model
+    node_params = dict(model_path=str(Path(model).resolve()), seed=seed, qos_depth=1,
+                       # lockstep pauses between episodes must not look like a dead robot
+                       observation_timeout_s=max(2.0 * action_timeout_s, 1.0))
     if robots > 1:
-        node_cmd += ["-p", f"robots:=[{','.join(names)}]"]
-    goal_topic = ["-p", "goal_topic:=goal"] if runtime.observation_parts else []  # a goal-reaching model
-    node_cmd += goal_topic
+        node_params["robots"] = names
+    if goal_topic:
+        node_params["goal_topic"] = goal_topic
     if expect_sha256:  # the node checks the file itself too: it is what a robot would run
-        node_cmd += ["-p", f"model_sha256:={expect_sha256}"]
+        node_params["model_sha256"] = expect_sha256
+    node_cmd = [str(BIN / "policy_node"), *ros_args(**node_params)]
+    goal_topic = ["-p", f"goal_topic:={goal_topic}"] if goal_topic else []
 
     def bridge_cmd(i: int, robot_names: list[str]) -> list[str]:
         first = names.index(robot_names[0])  # robot j is seeded seed + j, in whichever process

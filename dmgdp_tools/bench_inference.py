@@ -13,8 +13,8 @@ from typing import Callable
 
 import numpy as np
 
-from export import contract as C
-from export.runtime import ModelError, PolicyRuntime
+from dmgdp_runtime import contract as C
+from dmgdp_runtime.runtime import ModelError, PolicyRuntime
 
 
 def _timed_us(fn: Callable[[], object], iters: int, warmup: int) -> np.ndarray:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from dmgdp_core.goals import flatten
+from .goals import flatten
 
 from . import contract as C
 
@@ -316,7 +316,7 @@ class PolicyRuntime:
         return np.tile((self.action_low + self.action_high) / 2, (rows, 1)).astype(np.float32)
 
     def _noise(self, rng: np.random.Generator, rows: int) -> np.ndarray:
-        return rng.standard_normal((rows, self.candidates, self.n_timesteps + 1, self.act_dim), dtype=np.float32)
+        return draw_noise(rng, rows, self.candidates, (self.n_timesteps + 1, self.act_dim))
 
     def _run(self, raw, obs, prev_obs, prev_act, noise):
         action, q, ood = self.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise,
@@ -324,6 +324,12 @@ class PolicyRuntime:
         # A NaN OOD score, or any observation outside the bounds (even clipped), scores 0.
         ood = np.where(np.isfinite(ood) & self.in_bounds(raw), ood, 0.0).astype(np.float32)
         return action, q, ood
+
+
+def draw_noise(rng: np.random.Generator, rows: int, candidates: int, per_sample: tuple[int, ...]) -> np.ndarray:
+    """The noise input of `rows` served actions, K candidates each: float32 [rows, K, *per_sample].
+    The one way noise is drawn, by the runtime and by the torch evaluation alike."""
+    return rng.standard_normal((rows, candidates, *per_sample), dtype=np.float32)
 
 
 class PolicyStream:

@@ -1,0 +1,130 @@
+"""The policy node's model reloads (`~/load_model`, or a `model_path` set while it runs).
+
+A reload never blocks the executor: the new model is loaded, checked against itself and against the
+serving one, and warmed up in a worker thread (onnxruntime releases the GIL meanwhile); the worker
+then wakes the executor (a guard condition), which swaps it in between two callbacks. The parameters
+always name what serves: a refused path is put back, a loaded one written."""
+
+from __future__ import annotations
+
+import threading
+
+from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.task import Future
+
+from dmgdp_runtime.node_params import RUNTIME_PARAMETERS, typed
+from dmgdp_runtime.runtime import ModelError, PolicyRuntime
+
+
+class ModelReloads:
+    """Mixed into PolicyNode: the reload state lives in the node (`_loading`, `_loader`, `_loaded`,
+    `_load_waiters`, `_load_done`), created in its __init__; `self.runtime` is swapped under `self.lock`."""
+
+    def _wait_for_load(self, why: str) -> None:
+        """Cleanup and shutdown: a load in flight finishes (under a second) and is refused."""
+        if self._loader is not None:
+            self._loader.join()
+            self._loader = None
+        self._on_model_loaded(refuse=why)
+    def _serving_request(self) -> tuple[str, str]:
+        return self.p.model_path, self.p.model_sha256
+
+    def _requested(self, changed: dict) -> tuple[str, str]:
+        path = changed.get("model_path", self.get_parameter("model_path").value)
+        sha256 = changed.get("model_sha256", self.get_parameter("model_sha256").value)
+        return typed("model_path", path), typed("model_sha256", sha256 or "")
+
+    def _start_load(self, path: str, sha256: str) -> str | None:
+        """Start loading in the worker thread; None, or why not."""
+        if self.runtime is None:
+            return "not configured: configure loads the model that model_path names"
+        if self._loading is not None:
+            return f"a reload of {self._loading} is in progress: try again when it has answered"
+        self._loading = path
+        self._loader = threading.Thread(target=self._load_in_worker, args=(self.runtime, path, sha256),
+                                        name="model-loader", daemon=True)
+        self._loader.start()
+        return None
+
+    def _load_in_worker(self, serving: PolicyRuntime, path: str, sha256: str) -> None:
+        try:
+            candidate = self._load_model(path, sha256)
+            reason = serving.compatible_with(candidate)
+        except (ModelError, ValueError) as exc:
+            candidate, reason = None, str(exc)
+        except Exception as exc:  # whatever else a file can make onnxruntime raise: refused, never a crash
+            candidate, reason = None, f"{type(exc).__name__}: {exc}"
+        self._loaded = (path, sha256, None if reason else candidate, reason)
+        self._load_done.trigger()
+
+    def _on_model_loaded(self, refuse: str | None = None) -> None:
+        """On the executor, after the worker: swap or refuse, then answer whoever waits."""
+        if self._loaded is None:
+            return
+        (path, sha256, candidate, reason), self._loaded, self._loading = self._loaded, None, None
+        waiters, self._load_waiters = self._load_waiters, []
+        if refuse:
+            candidate, reason = None, refuse
+        if candidate is None:
+            self.counters["reloads_refused"] += 1
+            message = f"model {path} refused, still serving {self.p['model_path']}: {reason}"
+            self.get_logger().error(message)
+        else:
+            with self.lock:
+                self.runtime = candidate  # one reference swap: the next inference uses the new model
+            self.p.model_path, self.p.model_sha256 = path, sha256
+            self.counters["reloads"] += 1
+            message = f"now serving {path} ({candidate.provenance})"
+            self.get_logger().info(message)
+        if self.runtime is not None and self._requested({}) != self._serving_request():
+            # atomically: set one by one, the first would ask for a load of a mismatched pair
+            self.set_parameters_atomically([Parameter("model_path", value=self.p.model_path),
+                                            Parameter("model_sha256", value=self.p.model_sha256)])
+        for waiter in waiters:
+            waiter.set_result((candidate is not None, message))
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """model_path (and model_sha256, set together to change a pinned model): accepted at once when
+        typed right and no other reload is loading; the load follows (`_on_parameters_set`)."""
+        changed = {p.name: p.value for p in params if p.name in RUNTIME_PARAMETERS}
+        if not changed:
+            return SetParametersResult(successful=True)
+        try:
+            request = self._requested(changed)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if self.runtime is None:  # not configured: configure loads whatever is set
+            self.p.model_path, self.p.model_sha256 = request
+        elif request != self._serving_request() and self._loading is not None:
+            return SetParametersResult(successful=False, reason=f"a reload of {self._loading} is in progress")
+        return SetParametersResult(successful=True)
+
+    def _on_parameters_set(self, params) -> None:
+        if self.runtime is None or not any(p.name in RUNTIME_PARAMETERS for p in params):
+            return
+        request = self._requested({})
+        if request != self._serving_request():
+            self._start_load(*request)
+
+    async def _on_load_model(self, request: SetParameters.Request, response: SetParameters.Response):
+        """~/load_model: model_path (and model_sha256) as in a parameter set, answered once the model
+        serves, or with why it was refused (the parameter set answers before the load)."""
+        names = [p.name for p in request.parameters]
+        try:
+            unknown = sorted(set(names) - set(RUNTIME_PARAMETERS))
+            if not names or unknown:
+                raise ValueError(f"load_model takes {list(RUNTIME_PARAMETERS)}, got {names}")
+            error = self._start_load(*self._requested({p.name: parameter_value_to_python(p.value)
+                                                        for p in request.parameters}))
+        except ValueError as exc:
+            error = str(exc)
+        if error is None:
+            waiter = Future()
+            self._load_waiters.append(waiter)
+            served, message = await waiter
+        else:
+            served, message = False, error
+        response.results = [SetParametersResult(successful=served, reason=message) for _ in names or [None]]
+        return response
