@@ -7,7 +7,6 @@ in `losses.py`. Variants (`config.ALGORITHMS`) switch terms on and off in this s
 from __future__ import annotations
 
 import copy
-import random
 
 import torch
 from torch import nn
@@ -17,7 +16,7 @@ from .config import TrainConfig
 from .replay import Batch
 from .networks import StackedDiscriminator, TwinCritic
 from dmgdp_runtime.scores import auroc
-from .policies import make_policy
+from .policies import OneStepPolicy, make_policy
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -45,10 +44,13 @@ class Agent(nn.Module):
         self.critic = TwinCritic(obs_dim, act_dim, config.hidden_dim)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.discriminator = StackedDiscriminator(obs_dim, act_dim, config.disc_hidden) if spec.use_discriminator else None
+        # actor "onestep": the student that serves; self.actor is then its teacher
+        self.student = OneStepPolicy(obs_dim, act_dim, config.hidden_dim) if config.actor == "onestep" else None
 
         self.actor_opt = _adam(self.actor.parameters(), config.actor_lr)
         self.critic_opt = _adam(self.critic.parameters(), config.critic_lr)
         self.disc_opt = _adam(self.discriminator.parameters(), config.disc_lr) if self.discriminator else None
+        self.student_opt = _adam(self.student.parameters(), config.actor_lr) if self.student else None
         self.schedulers = []
         if config.lr_decay:
             self.schedulers = [torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.steps, eta_min=0.0)
@@ -67,20 +69,28 @@ class Agent(nn.Module):
         update_actor = self.step % cfg.policy_delay == 0
         metrics: dict[str, torch.Tensor] = {}
 
-        # pi(s) and pi(s') are sampled once: the discriminator step uses them detached, the actor step
-        # with their graph. Sharing is exact: the actor's parameters do not change in between.
-        # EDP's actor takes its actions from the BC pass instead, so the chain needs no graph.
-        fake = fake_next = None
+        # pi(s) and pi(s_2) (s_2: the second pair's state) are sampled once: the discriminator step uses
+        # them detached, the actor step with their graph. Sharing is exact: the actor's parameters do not
+        # change in between. EDP's actor takes its actions from the BC pass instead, so the chain needs no
+        # graph. With a one-step student, the student's pairs (one pass each) are what D judges.
+        student = self._student_pairs(batch, update_actor) if self.student is not None else None
+        fake = fake_pair = None
         if spec.use_discriminator:
-            with torch.set_grad_enabled(update_actor and cfg.actor_update == "chain"):
-                fake, fake_next = self._sample_pairs(batch)
-            metrics.update(self._update_discriminator(batch, fake.detach(), fake_next.detach()))
+            if student is not None and cfg.student_disc:
+                fake, fake_pair = student[1].clamp(-1, 1), student[2].clamp(-1, 1)
+            else:
+                with torch.set_grad_enabled(update_actor and cfg.actor_update == "chain" and student is None):
+                    fake, fake_pair = self._sample_pairs(batch)
+            metrics.update(self._update_discriminator(batch, fake.detach(), fake_pair.detach()))
 
         critic_metrics, q_data = self._update_critic(batch)
         metrics.update(critic_metrics)
 
-        if update_actor:
-            metrics.update(self._update_actor(batch, fake, fake_next, q_data))
+        if update_actor and student is None:
+            metrics.update(self._update_actor(batch, fake, fake_pair, q_data))
+        elif update_actor:
+            metrics.update(self._update_teacher(batch, fake, fake_pair))
+            metrics.update(self._update_student(batch, student, q_data))
 
         self._update_targets()
         for scheduler in self.schedulers:
@@ -103,14 +113,35 @@ class Agent(nn.Module):
         over [s; s_2] (rows are independent: the same as two chains of B)."""
         return self._chain(torch.cat([b.obs, b.pair_obs])).chunk(2)
 
-    def _update_discriminator(self, b: Batch, fake: torch.Tensor, fake_next: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _target_actions(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """a' of the critic's target: the policy that serves, the student's one pass or the EMA actor's chain."""
+        return self.student.sample(next_obs) if self.student is not None else self._chain(next_obs, self.actor_target)
+
+    def _student_pairs(self, b: Batch, with_graph: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(z, mu(s, z) unclipped, mu(s_2, z_2) unclipped): one student pass over [s; s_2]."""
+        noise = torch.randn(self.student.noise_shape(2 * b.obs.shape[0]), device=b.obs.device)
+        with torch.set_grad_enabled(with_graph):
+            raw, raw_pair = self.student.raw(torch.cat([b.obs, b.pair_obs]), noise).chunk(2)
+        return noise[: b.obs.shape[0]], raw, raw_pair
+
+    @torch.no_grad()
+    def _teacher_actions(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The teacher's chain from a^N = z (noise slot 0): the deterministic DDIM map, or the training
+        sampler with fresh noise at each step (`distill_sampler`). z: [B, 1, A] -> [B, A]."""
+        if self.config.distill_sampler == "ddim":
+            return self.actor.sample_ddim(obs, z[:, 0])
+        noise = torch.randn(self.actor.noise_shape(obs.shape[0]), device=obs.device)
+        noise[:, 0] = z[:, 0]
+        return self.actor.sample(obs, noise)
+
+    def _update_discriminator(self, b: Batch, fake: torch.Tensor, fake_pair: torch.Tensor) -> dict[str, torch.Tensor]:
         """Eq. 18 on stacked neighbour pairs: real (s, a, s_2, a_2), fake (s, pi(s), s_2, pi(s_2)), `disc_steps`
         times on this batch (a fresh gradient-penalty interpolation each time)."""
         cfg = self.config
         for _ in range(cfg.disc_steps):
             d_real = self.discriminator(b.obs, b.act, b.pair_obs, b.pair_act)
-            d_fake = self.discriminator(b.obs, fake, b.pair_obs, fake_next)
-            penalty = losses.gradient_penalty(self.discriminator, b.obs, b.act, b.pair_obs, b.pair_act, fake, fake_next)
+            d_fake = self.discriminator(b.obs, fake, b.pair_obs, fake_pair)
+            penalty = losses.gradient_penalty(self.discriminator, b.obs, b.act, b.pair_obs, b.pair_act, fake, fake_pair)
             loss = losses.wgan_discriminator_loss(d_fake, d_real, penalty, cfg.gp_weight, b.mask)
             self.disc_opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -122,17 +153,18 @@ class Agent(nn.Module):
                 "losses/disc_penalty": losses.masked_mean(penalty, b.mask).detach()}
 
     def _update_critic(self, b: Batch) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Eq. 16 with a' from the target (EMA) actor; optional max-Q backup over sampled a'.
+        """Eq. 16 with a' from the target (EMA) actor, or from the student that serves; optional max-Q
+        backup over sampled a'.
         Also returns Q_1(s, a), taken before the critic step, for alpha in Eq. 17."""
         cfg = self.config
         with torch.no_grad():
             if cfg.max_q_backup:
                 n = cfg.backup_samples
                 next_obs_rpt = b.next_obs.repeat_interleave(n, dim=0)
-                next_q1, next_q2 = self.critic_target(next_obs_rpt, self._chain(next_obs_rpt, self.actor_target))
+                next_q1, next_q2 = self.critic_target(next_obs_rpt, self._target_actions(next_obs_rpt))
                 next_q1, next_q2 = next_q1.view(-1, n).amax(1), next_q2.view(-1, n).amax(1)
             else:
-                next_q1, next_q2 = self.critic_target(b.next_obs, self._chain(b.next_obs, self.actor_target))
+                next_q1, next_q2 = self.critic_target(b.next_obs, self._target_actions(b.next_obs))
             target = losses.td_target(b.reward, b.not_done, next_q1, next_q2, cfg.discount)
         q1, q2 = self.critic(b.obs, b.act)
         loss = losses.critic_loss(q1, q2, target)
@@ -144,68 +176,120 @@ class Agent(nn.Module):
         self.critic_opt.step()
         return metrics, q1.detach()
 
-    def actor_objective(self, b: Batch, fake: torch.Tensor | None, fake_next: torch.Tensor | None,
+    def actor_objective(self, b: Batch, fake: torch.Tensor | None, fake_pair: torch.Tensor | None,
                         q_data: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
         """Eq. 17, to minimise: -alpha Q(s, pi(s)) - S_D + lambda * [D(s, pi(s)) / D(s, a)] * L_d.
-        fake, fake_next: pi(s), pi(s') with their graph through the chain, or None to sample them here;
+        fake, fake_pair: pi(s), pi(s_2) with their graph through the chain, or None to sample them here;
         with actor_update edp they are not used (the actor's actions come from its BC pass).
         Returns (loss, its terms, the confidence weight per sample)."""
         cfg, spec = self.config, self.config.spec
         if cfg.actor_update == "edp":  # EDP: pi(s) is a^0 predicted from the noised data action (same pass as L_d)
             bc, fake = self.actor.bc_loss_and_estimate(b.obs, b.act)
             if spec.use_discriminator:
-                fake_next = self.actor.bc_loss_and_estimate(b.pair_obs, b.pair_act)[1]
+                fake_pair = self.actor.bc_loss_and_estimate(b.pair_obs, b.pair_act)[1]
         else:
             if fake is None and spec.use_discriminator:
-                fake, fake_next = self._sample_pairs(b)
+                fake, fake_pair = self._sample_pairs(b)
             elif fake is None:
                 fake = self._chain(b.obs)
             bc = self.actor.bc_loss(b.obs, b.act)
         weight = torch.ones_like(bc)
         score = None
         if spec.use_discriminator:
-            d_fake = self.discriminator(b.obs, fake, b.pair_obs, fake_next)
+            d_fake = self.discriminator(b.obs, fake, b.pair_obs, fake_pair)
             score = losses.policy_score(d_fake, cfg.score_c)  # Eq. 15
             if spec.use_confidence:
                 with torch.no_grad():
                     d_real = self.discriminator(b.obs, b.act, b.pair_obs, b.pair_act)
                 weight = losses.confidence_weight(d_fake, d_real, b.mask, cfg.d_min, cfg.confidence_min,
                                                   cfg.confidence_max, cfg.confidence)  # Eq. 14
-        q_pi, q_scale = None, q_data
-        if spec.use_q and cfg.q_term == "diffusion_ql":
-            # official Diffusion-QL: one critic at random, normalised by the other's |Q(s, pi(s))|
-            q1_pi, q2_pi = self.critic(b.obs, fake)
-            q_pi, q_scale = (q1_pi, q2_pi.detach()) if random.random() > 0.5 else (q2_pi, q1_pi.detach())
-        elif spec.use_q:  # Eq. 17: Q_1(s, pi(s)) with alpha = 1 / E|Q_1(s, a)| over the data's pairs
-            q_pi = self.critic.q1_value(b.obs, fake)
+        q_pi, q_scale = self._q_term(b, fake, q_data)
         loss, terms = losses.actor_loss(q_pi, q_scale, score, weight, bc, cfg.lam, cfg.score_weight, b.mask,
                                         use_q=spec.use_q, eta=cfg.eta)
         terms["bc_unweighted"] = bc.mean()
         return loss, terms, weight
 
-    def _update_actor(self, b: Batch, fake: torch.Tensor | None, fake_next: torch.Tensor | None,
+    def _update_actor(self, b: Batch, fake: torch.Tensor | None, fake_pair: torch.Tensor | None,
                       q_data: torch.Tensor) -> dict[str, torch.Tensor]:
         cfg = self.config
-        loss, terms, weight = self.actor_objective(b, fake, fake_next, q_data)
-        # Gradients for the actor only: the critic's and D's weight gradients of this loss are never used.
-        params = list(self.actor.parameters())
-        for p, g in zip(params, torch.autograd.grad(loss, params, allow_unused=True)):
-            p.grad = g
+        loss, terms, weight = self.actor_objective(b, fake, fake_pair, q_data)
         metrics = {"losses/actor_loss": loss.detach(), "losses/bc_loss_unweighted": terms.pop("bc_unweighted").detach(),
                    "disc/confidence": weight.mean()}
         if cfg.spec.use_confidence:
             p10, p50, p90 = torch.quantile(weight.float(), weight.new_tensor([0.1, 0.5, 0.9], dtype=torch.float32))
             metrics.update({"disc/confidence_p10": p10, "disc/confidence_p50": p50, "disc/confidence_p90": p90})
         metrics.update({f"losses/{k}": v.detach() for k, v in terms.items()})
-        if cfg.grad_clip > 0:
-            metrics["grad/actor_norm"] = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip, foreach=True)
-        self.actor_opt.step()
+        metrics.update(self._step(self.actor, self.actor_opt, loss, "actor"))
+        return metrics
+
+    def _update_teacher(self, b: Batch, fake: torch.Tensor | None, fake_pair: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """The student's teacher: Eq. 17 without its Q and S_D terms, lambda * [D(s, pi(s)) / D(s, a)] * L_d,
+        the ratio read on the generator D judges (detached). No gradient passes through a chain."""
+        cfg, spec = self.config, self.config.spec
+        bc = self.actor.bc_loss(b.obs, b.act)
+        weight = torch.ones_like(bc)
+        if spec.use_confidence:
+            with torch.no_grad():
+                d_fake = self.discriminator(b.obs, fake.detach(), b.pair_obs, fake_pair.detach())
+                d_real = self.discriminator(b.obs, b.act, b.pair_obs, b.pair_act)
+            weight = losses.confidence_weight(d_fake, d_real, b.mask, cfg.d_min, cfg.confidence_min,
+                                              cfg.confidence_max, cfg.confidence)  # Eq. 14
+        loss, _ = losses.actor_loss(None, None, None, weight, bc, cfg.lam, 0.0, b.mask, use_q=False)
+        metrics = {"losses/actor_loss": loss.detach(), "losses/bc_loss_unweighted": bc.mean().detach(),
+                   "disc/confidence": weight.mean()}
+        metrics.update(self._step(self.actor, self.actor_opt, loss, "actor"))
+        return metrics
+
+    def _update_student(self, b: Batch, student: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+                        q_data: torch.Tensor) -> dict[str, torch.Tensor]:
+        """mu minimises -eta alpha Q(s, mu(s, z)) - S_D(s, mu) + beta ||mu(s, z) - chain(s, z)||^2: Eq. 17
+        with the teacher's chain from the same z in the place of the data (no gradient into the teacher)."""
+        cfg, spec = self.config, self.config.spec
+        z, raw, raw_pair = student
+        distill = losses.distill_loss(raw, self._teacher_actions(b.obs, z))
+        action = raw.clamp(-1.0, 1.0)
+        score = None
+        if spec.use_discriminator and cfg.student_disc:
+            score = losses.policy_score(self.discriminator(b.obs, action, b.pair_obs, raw_pair.clamp(-1.0, 1.0)),
+                                        cfg.score_c)  # Eq. 15
+        q_pi, q_scale = self._q_term(b, action, q_data)
+        loss, terms = losses.actor_loss(q_pi, q_scale, score, torch.ones_like(distill), distill, cfg.distill_weight,
+                                        cfg.score_weight, b.mask, use_q=spec.use_q, eta=cfg.eta)
+        metrics = {"losses/student_loss": loss.detach(), "losses/student_distill": distill.mean().detach()}
+        metrics.update({f"losses/student_{k}": v.detach() for k, v in terms.items() if k != "bc_loss"})
+        metrics.update(self._step(self.student, self.student_opt, loss, "student"))
+        return metrics
+
+    def _q_term(self, b: Batch, action: torch.Tensor, q_data: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """(the Q of Eq. 17's term, the scale of its alpha): Q_1(s, pi(s)) over E|Q_1(s, a)| (paper), or
+        official Diffusion-QL's one critic at random over the other's |Q(s, pi(s))| (the coin from torch's
+        generator, the training stream's)."""
+        cfg = self.config
+        if not cfg.spec.use_q:
+            return None, q_data
+        if cfg.q_term == "diffusion_ql":
+            q1_pi, q2_pi = self.critic(b.obs, action)
+            return (q1_pi, q2_pi.detach()) if torch.rand(()).item() > 0.5 else (q2_pi, q1_pi.detach())
+        return self.critic.q1_value(b.obs, action), q_data
+
+    def _step(self, module: nn.Module, opt: torch.optim.Optimizer, loss: torch.Tensor, name: str) -> dict[str, torch.Tensor]:
+        """Gradients of `loss` for `module` only (the critic's and D's of this loss are never used), clipped, applied."""
+        params = list(module.parameters())
+        for p, g in zip(params, torch.autograd.grad(loss, params, allow_unused=True)):
+            p.grad = g
+        metrics = {}
+        if self.config.grad_clip > 0:
+            metrics[f"grad/{name}_norm"] = nn.utils.clip_grad_norm_(params, self.config.grad_clip, foreach=True)
+        opt.step()
         return metrics
 
     def actor_term_grad_norms(self, b: Batch) -> dict[str, float]:
         """The actor-gradient norm of each term of Eq. 17 on its own (alpha Q, S_D, weighted BC), as the
-        term enters the loss (with lambda and the S_D weight). A diagnostic: no parameter changes."""
+        term enters the loss (with lambda and the S_D weight). A diagnostic: no parameter changes. With a
+        one-step student there is no such actor (its teacher learns by BC alone): empty."""
         cfg = self.config
+        if self.student is not None:
+            return {}
         with torch.no_grad():
             q_data = self.critic.q1_value(b.obs, b.act)
         _, terms, _ = self.actor_objective(b, None, None, q_data)
@@ -227,8 +311,9 @@ class Agent(nn.Module):
         """How well D tells real stacked pairs from generated ones on `b` (a fixed held-out batch):
         AUROC = P(D(real) > D(fake)), ties counted half. 0.5: D cannot tell them apart."""
         real = self.discriminator(b.obs, b.act, b.pair_obs, b.pair_act)[b.mask > 0]
-        fake, fake_next = self.actor.sample(torch.cat([b.obs, b.pair_obs])).chunk(2)
-        fake = self.discriminator(b.obs, fake, b.pair_obs, fake_next)[b.mask > 0]
+        judged = self.student if self.student is not None and self.config.student_disc else self.actor
+        fake, fake_pair = judged.sample(torch.cat([b.obs, b.pair_obs])).chunk(2)
+        fake = self.discriminator(b.obs, fake, b.pair_obs, fake_pair)[b.mask > 0]
         return {"disc/auroc_heldout": auroc(real.float().cpu().numpy(), fake.float().cpu().numpy())}
 
     def _update_targets(self) -> None:
@@ -239,15 +324,20 @@ class Agent(nn.Module):
             soft_update(self.actor_target, self.actor, 1.0 if self.step < cfg.ema_start else 1.0 - cfg.ema_decay)
 
     # ------------------------------------------------------------------ acting and state
+    @property
+    def served(self) -> nn.Module:
+        """The policy that acts and exports: the one-step student where there is one, else the actor."""
+        return self.student if self.student is not None else self.actor
+
     @torch.no_grad()
     def act(self, obs: torch.Tensor, candidates: int, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """The served policy. obs: [B, S] normalised; noise: [B, K, *actor.noise_shape(1)[1:]] or None
+        """The served policy. obs: [B, S] normalised; noise: [B, K, *served.noise_shape(1)[1:]] or None
         -> [B, A] in [-1, 1]: K samples per state, one taken by `select_candidate`."""
         batch = obs.shape[0]
         obs_k = obs.repeat_interleave(candidates, dim=0)
         if noise is not None:
             noise = noise.reshape(batch * candidates, *noise.shape[2:])
-        actions = self.actor.sample(obs_k, noise)
+        actions = self.served.sample(obs_k, noise)
         if candidates == 1:
             return actions
         q = self.critic_target.q_min(obs_k, actions).view(batch, candidates)
@@ -260,6 +350,8 @@ class Agent(nn.Module):
                  "schedulers": [s.state_dict() for s in self.schedulers]}
         if self.disc_opt is not None:
             state["disc_opt"] = self.disc_opt.state_dict()
+        if self.student_opt is not None:
+            state["student_opt"] = self.student_opt.state_dict()
         return state
 
     def load_training_state(self, state: dict) -> None:
@@ -271,6 +363,8 @@ class Agent(nn.Module):
             scheduler.load_state_dict(s)
         if self.disc_opt is not None:
             self.disc_opt.load_state_dict(state["disc_opt"])
+        if self.student_opt is not None:
+            self.student_opt.load_state_dict(state["student_opt"])
 
 
 def select_candidate(q: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

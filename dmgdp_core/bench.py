@@ -26,14 +26,20 @@ def synthetic_transitions(obs_dim: int, act_dim: int, size: int = 100_000, episo
 
 
 def bench_settings(precisions: tuple[str, ...] = ("fp32",), actor_updates: tuple[str, ...] = ("chain",),
-                   compiles: tuple[bool, ...] = (False,)) -> dict[str, dict]:
-    """Each precision x actor update x compile as a named setting: "fp32", "bf16+edp", "fp32+compile", ..."""
+                   compiles: tuple[bool, ...] = (False,), actors: tuple[str, ...] = ("chain",)) -> dict[str, dict]:
+    """Each actor x precision x actor update x compile as a named setting: "fp32", "bf16+edp",
+    "fp32+compile", "fp32+onestep", ... (a one-step student has no EDP form)."""
     settings = {}
-    for compiled in compiles:
-        for update in actor_updates:
-            for precision in precisions:
-                name = precision + ("" if update == "chain" else f"+{update}") + ("+compile" if compiled else "")
-                settings[name] = {"precision": precision, "actor_update": update, "compile": compiled}
+    for actor in actors:
+        for compiled in compiles:
+            for update in actor_updates:
+                if actor == "onestep" and update != "chain":
+                    continue
+                for precision in precisions:
+                    name = (precision + ("" if update == "chain" else f"+{update}") + ("+compile" if compiled else "")
+                            + ("" if actor == "chain" else f"+{actor}"))
+                    settings[name] = {"precision": precision, "actor_update": update, "compile": compiled,
+                                      "actor": actor}
     return settings
 
 

@@ -39,6 +39,8 @@ CONFIDENCE_FORMS = ("sample", "batch")
 Q_TERMS = ("paper", "diffusion_ql")
 ACTOR_UPDATES = ("chain", "edp")
 DISC_PAIRS = ("successor", "neighbour")  # replay.ReplayBuffer
+ACTORS = ("chain", "onestep")  # what serves: the diffusion chain, or a one-step student distilled from it
+DISTILL_SAMPLERS = ("ddim", "stochastic")
 RENAMED = {"eval_candidates": "candidates"}  # config keys of files written under an older name
 
 
@@ -95,6 +97,19 @@ class TrainConfig:
     # pass as the BC loss. The discriminator still trains on chain samples, and evaluation and the
     # exported model always sample the full chain.
     actor_update: str = "chain"
+    # What serves. "chain": the diffusion actor's reverse chain (the paper). "onestep": a one-step
+    # student mu(s, z) (policies.OneStepPolicy, as in Flow Q-Learning) takes the Q term, the critic's
+    # target and, for dmgdp, the discriminator; the diffusion actor becomes its teacher, trained by its
+    # (confidence-weighted) BC loss alone, so nothing back-propagates through a chain.
+    actor: str = "chain"
+    # beta: weight of the student's distillation loss ||mu(s, z) - chain(s, z)||^2 (mean over action dims)
+    distill_weight: float = 1.0
+    # the teacher's chain the student copies from the same z: "ddim" (deterministic, a map of z) or
+    # "stochastic" (the training sampler with fresh noise at each step: the student learns its average)
+    distill_sampler: str = "ddim"
+    # dmgdp with a student: D judges the student's pairs and S_D enters the student's loss (the
+    # teacher's confidence ratio then reads D on the student's actions); false: D judges the teacher's
+    student_disc: bool = True
     max_q_backup: bool = False  # antmaze: target from the max over `backup_samples` actions
     backup_samples: int = 10
     reward_scale: float = 1.0  # r <- (r + reward_shift) * reward_scale (antmaze: shift -0.5, scale 4)
@@ -161,6 +176,15 @@ class TrainConfig:
             raise ValueError(f"unknown actor_update {self.actor_update!r}; choose one of {ACTOR_UPDATES}")
         if self.actor_update == "edp" and self.spec.policy != "diffusion":
             raise ValueError(f"actor_update 'edp' needs a diffusion policy; {self.algo!r} has a {self.spec.policy!r} policy")
+        if self.actor not in ACTORS:
+            raise ValueError(f"unknown actor {self.actor!r}; choose one of {ACTORS}")
+        if self.actor == "onestep" and (self.spec.policy != "diffusion" or self.actor_update != "chain"):
+            raise ValueError(f"actor 'onestep' needs a diffusion teacher and actor_update 'chain'; {self.algo!r} has a "
+                             f"{self.spec.policy!r} policy, actor_update {self.actor_update!r}")
+        if self.distill_sampler not in DISTILL_SAMPLERS:
+            raise ValueError(f"unknown distill_sampler {self.distill_sampler!r}; choose one of {DISTILL_SAMPLERS}")
+        if not self.distill_weight >= 0.0:
+            raise ValueError(f"distill_weight must be >= 0, got {self.distill_weight=}")
         if self.disc_pair not in DISC_PAIRS:
             raise ValueError(f"unknown disc_pair {self.disc_pair!r}; choose one of {DISC_PAIRS}")
         if self.confidence not in CONFIDENCE_FORMS:

@@ -28,7 +28,7 @@ class TorchPolicy:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(self.normalizer.normalize(np.asarray(obs)[None]), device=self.device)
-        noise = draw_noise(self.rng, 1, self.candidates, self.agent.actor.noise_shape(1)[1:])
+        noise = draw_noise(self.rng, 1, self.candidates, self.agent.served.noise_shape(1)[1:])
         a = self.agent.act(x, self.candidates, torch.as_tensor(noise, device=self.device))
         return self.center + self.half * a[0].cpu().numpy().astype(np.float64)
 

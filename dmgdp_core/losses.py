@@ -1,7 +1,8 @@
 """The losses of DMGDP, one pure function per term, named after the paper's equations.
 
-Conventions: tensors are per sample, shape [B]; `mask` is 1.0 where the sample has a neighbour
-(s', a') in its own trajectory and 0.0 at an episode's last step, where no stacked pair exists.
+Conventions: tensors are per sample, shape [B]. D sees a stacked pair (s, a, s_2, a_2), the second
+pair the data's successor (s', a') or a neighbour from another episode (`TrainConfig.disc_pair`);
+`mask` is 1.0 where the sample has a second pair and 0.0 where it has none (an episode's last step).
 """
 
 from __future__ import annotations
@@ -32,16 +33,16 @@ def wgan_discriminator_loss(d_fake: torch.Tensor, d_real: torch.Tensor, penalty:
     return masked_mean(d_fake, mask) - masked_mean(d_real, mask) + gp_weight * masked_mean(penalty, mask)
 
 
-def gradient_penalty(disc: nn.Module, state, action, next_state, next_action, fake_action, fake_next_action,
+def gradient_penalty(disc: nn.Module, state, action, pair_state, pair_action, fake_action, fake_pair_action,
                      generator: torch.Generator | None = None) -> torch.Tensor:
-    """Per-sample (||grad_a f(s, a_hat, s', a_hat')|| - 1)^2 with a_hat = e a + (1 - e) pi(s), e ~ U(0, 1)
+    """Per-sample (||grad_a f(s, a_hat, s_2, a_hat_2)|| - 1)^2 with a_hat = e a + (1 - e) pi(s), e ~ U(0, 1)
     per sample, the same e for both action slots of the stacked pair. -> [B]"""
     e = torch.rand(state.shape[0], 1, device=state.device, generator=generator)
     a_hat = (e * action + (1 - e) * fake_action).requires_grad_(True)
-    a_hat_next = (e * next_action + (1 - e) * fake_next_action).requires_grad_(True)
-    d = disc(state, a_hat, next_state, a_hat_next)
-    grad_a, grad_a_next = torch.autograd.grad(d.sum(), (a_hat, a_hat_next), create_graph=True)
-    grad_norm = torch.cat([grad_a, grad_a_next], dim=-1).norm(dim=-1)
+    a_hat_2 = (e * pair_action + (1 - e) * fake_pair_action).requires_grad_(True)
+    d = disc(state, a_hat, pair_state, a_hat_2)
+    grad_a, grad_a_2 = torch.autograd.grad(d.sum(), (a_hat, a_hat_2), create_graph=True)
+    grad_norm = torch.cat([grad_a, grad_a_2], dim=-1).norm(dim=-1)
     return (grad_norm - 1.0).pow(2)
 
 
@@ -84,3 +85,8 @@ def actor_loss(q_pi: torch.Tensor, q_scale: torch.Tensor, score: torch.Tensor | 
         terms["score"] = masked_mean(score, mask)
         loss = loss - score_weight * terms["score"]
     return loss, terms
+
+
+def distill_loss(student_action: torch.Tensor, teacher_action: torch.Tensor) -> torch.Tensor:
+    """||mu(s, z) - chain(s, z)||^2 per sample, mean over action dims, the teacher's side detached. -> [B]"""
+    return (student_action - teacher_action.detach()).pow(2).mean(dim=-1)

@@ -48,6 +48,17 @@ class DiffusionPolicy(nn.Module):
             a = self.schedule.reverse_step(a, eps, i, noise[:, k])
         return a.clamp(-1.0, 1.0)
 
+    def sample_ddim(self, state: torch.Tensor, a_n: torch.Tensor) -> torch.Tensor:
+        """The deterministic chain from a^N = a_n (DDIM, eta = 0): the map a one-step student distils.
+        state: [B, S]; a_n: [B, A] -> action [B, A] in [-1, 1]."""
+        n = self.n_timesteps
+        state_term = self.denoiser.state_term(state)
+        time_terms = self.denoiser.time_terms(torch.arange(1, n + 1, device=state.device))
+        a = a_n
+        for i in range(n, 0, -1):
+            a = self.schedule.ddim_step(a, self.denoiser.forward_terms(a, state_term + time_terms[i - 1]), i)
+        return a.clamp(-1.0, 1.0)
+
     def bc_loss(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Eq. 3 per sample: || eps - eps_theta(a^i, s, i) ||^2 (mean over action dims), i ~ U{1..N}. -> [B]"""
         return self.bc_loss_and_estimate(state, action)[0]
@@ -116,8 +127,32 @@ class GeneratorPolicy(nn.Module):
         return (self.sample(state) - action).pow(2).mean(dim=-1)
 
 
+class OneStepPolicy(nn.Module):
+    """mu(s, z), z ~ N(0, I) of the action's size: the denoiser's MLP without the step input, one pass
+    per action. Trained by distilling a diffusion teacher's chain from the same z (agent.py)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
+        super().__init__()
+        self.act_dim = act_dim
+        self.net = mlp(act_dim + obs_dim, hidden, act_dim)
+
+    def noise_shape(self, batch: int) -> tuple[int, int, int]:
+        # one slot: the exported contract's noise [B, K, N + 1, A] with N = 0
+        return (batch, 1, self.act_dim)
+
+    def raw(self, state: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """The unclipped output, what the distillation loss compares. state: [B, S]; noise: [B, 1, A] -> [B, A]."""
+        return self.net(torch.cat([noise[:, 0], state], dim=-1))
+
+    def sample(self, state: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """[B, S] -> action [B, A] in [-1, 1]."""
+        if noise is None:
+            noise = torch.randn(self.noise_shape(state.shape[0]), device=state.device)
+        return self.raw(state, noise).clamp(-1.0, 1.0)
+
+
 def make_policy(kind: str, obs_dim: int, act_dim: int, hidden: int, n_timesteps: int,
-                beta_min: float, beta_max: float, sampler: str = "literal") -> nn.Module:
+                beta_min: float, beta_max: float, sampler: str) -> nn.Module:
     if kind == "diffusion":
         return DiffusionPolicy(obs_dim, act_dim, hidden, n_timesteps, beta_min, beta_max, sampler)
     if kind == "vae":

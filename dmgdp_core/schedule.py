@@ -61,6 +61,9 @@ class VPSchedule(nn.Module):
             "post_x0_coef": betas * alphas_cumprod_prev.sqrt() / (1.0 - alphas_cumprod),
             "post_a_coef": (1.0 - alphas_cumprod_prev) * alphas.sqrt() / (1.0 - alphas_cumprod),
             "posterior_sigma": posterior_var.sqrt(),
+            # deterministic DDIM (eta = 0): a^{i-1} = sqrt(abar_{i-1}) a^0 + sqrt(1 - abar_{i-1}) eps
+            "ddim_a0_coef": alphas_cumprod_prev.sqrt(),
+            "ddim_eps_coef": (1.0 - alphas_cumprod_prev).sqrt(),
         }
         for name, value in buffers.items():
             self.register_buffer(name, value.float(), persistent=False)
@@ -74,6 +77,13 @@ class VPSchedule(nn.Module):
         """a^0 = (a^i - sqrt(1 - abar_i) eps) / sqrt(abar_i), unclipped. a_i, eps_pred: [B, A]; i: [B] long in 1..N."""
         idx = i - 1
         return self.x0_a_coef[idx, None] * a_i - self.x0_eps_coef[idx, None] * eps_pred
+
+    def ddim_step(self, a_i: torch.Tensor, eps_pred: torch.Tensor, i: int) -> torch.Tensor:
+        """The deterministic DDIM step (Song et al. 2021, eta = 0) from a^i to a^{i-1}, a^0 clipped to
+        the action box: a map of a^N alone, so that a student can learn it. i is a Python int in 1..N."""
+        k = i - 1
+        a0 = (self.x0_a_coef[k] * a_i - self.x0_eps_coef[k] * eps_pred).clamp(-1.0, 1.0)
+        return self.ddim_a0_coef[k] * a0 + self.ddim_eps_coef[k] * eps_pred
 
     def reverse_step(self, a_i: torch.Tensor, eps_pred: torch.Tensor, i: int, z: torch.Tensor) -> torch.Tensor:
         """One reverse step from a^i to a^{i-1} with this schedule's sampler; i is a Python int in 1..N."""

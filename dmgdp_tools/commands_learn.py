@@ -309,6 +309,8 @@ def _bench_train_step_args(sub) -> None:
                    help="chain (default), edp (one-step action estimate), or both, crossed with --precision")
     p.add_argument("--compile", default="off", choices=["off", "on", "both"],
                    help="TrainConfig.compile: torch.compile over the update's reverse chains (warm-up excluded)")
+    p.add_argument("--actor", default="chain", choices=["chain", "onestep", "both"],
+                   help="TrainConfig.actor: the chain, the one-step student (its teacher by BC alone), or both")
     p.add_argument("--policy-delay", type=int, default=None, help="override TrainConfig.policy_delay")
     p.add_argument("--profile", action="store_true", help="also print where a step's time goes, by op group")
     p.set_defaults(func=_bench_train_step)
@@ -320,10 +322,11 @@ def _bench_train_step(args: argparse.Namespace) -> int:
     precisions = PRECISIONS if args.precision == "both" else (args.precision,)
     updates = ACTOR_UPDATES if args.actor_update == "both" else (args.actor_update,)
     compiles = {"off": (False,), "on": (True,), "both": (False, True)}[args.compile]
+    actors = ("chain", "onestep") if args.actor == "both" else (args.actor,)
     overrides = {} if args.policy_delay is None else {"policy_delay": args.policy_delay}
     print_bench(bench_train_step(args.algo, obs_dim=args.obs_dim, act_dim=args.act_dim, batch=args.batch, steps=args.steps,
                                  device=args.device, threads=args.threads,
-                                 settings=bench_settings(precisions, updates, compiles), profile=args.profile,
+                                 settings=bench_settings(precisions, updates, compiles, actors), profile=args.profile,
                                  **overrides))
     return 0
 

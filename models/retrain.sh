@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Retrain and re-export a shipped model with TrainConfig's current defaults (issue 13, item 6), the
+# Retrain and re-export a shipped model with TrainConfig's current defaults, the
 # model card's recipe in one command. Resumable: run it again after a kill (or in a new session with
 # the run folder copied back) and training continues from the last checkpoint.
 #

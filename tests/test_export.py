@@ -128,3 +128,38 @@ def test_bench_inference_prints_json_last(checkpoint, tmp_path):
     # every node of the graph ran once per call and is counted under its operator type
     assert profile["calls"] == 300 and round(sum(op["nodes"] for op in profile["ops"].values())) >= 30
     assert {"Gemm", "Exp"} <= set(profile["ops"]) and 0 < profile["kernel_us"] <= profile["run_p50_us"] * 1.5
+
+
+def test_torch_evaluation_serves_what_the_export_serves_on_the_runtimes_noise(checkpoint, tmp_path):
+    """Same seed, same observations: the checkpoint's TorchPolicy and the exported model's runtime draw
+    the same noise and pick the same candidate, so their actions agree to float precision."""
+    from dmgdp_core.evaluate import TorchPolicy
+    from dmgdp_runtime.rollout import OnnxPolicy
+    from dmgdp_runtime.runtime import PolicyRuntime
+
+    out = tmp_path / "k5.onnx"
+    export_checkpoint(checkpoint, out, candidates=5)
+    agent, payload = agent_from_checkpoint(checkpoint)
+    agent.eval()
+    info = payload["dataset"]
+    torch_policy = TorchPolicy(agent, Normalizer.from_dict(payload["normalizer"]), info["action_low"],
+                               info["action_high"], 5, seed=7)
+    onnx_policy = OnnxPolicy(PolicyRuntime(out, seed=7, out_of_bounds="allow"))
+    observations = np.random.default_rng(1).standard_normal((40, 7))
+    torch_actions = np.stack([torch_policy(o) for o in observations])
+    onnx_actions = np.stack([onnx_policy(o) for o in observations])
+    np.testing.assert_allclose(torch_actions, onnx_actions, atol=1e-4)
+    other = TorchPolicy(agent, Normalizer.from_dict(payload["normalizer"]), info["action_low"], info["action_high"],
+                        5, seed=8)
+    assert np.abs(np.stack([other(o) for o in observations]) - onnx_actions).max() > 1e-2  # the seed matters
+
+
+def test_eval_of_a_checkpoint_and_of_its_export_give_the_same_returns(hopper_model, datasets_root):
+    """`dmgdp eval CHECKPOINT.pt` scores the policy that ships: each return within 1 % of the export's."""
+    runs = {}
+    for path in (hopper_model.parent / "run" / "checkpoint.pt", hopper_model):
+        proc = run_cli("eval", str(path), "--episodes", "3", "--seed", "0", "--candidates", "2",
+                       env_root=datasets_root)
+        runs[path.suffix] = json.loads(proc.stdout.strip().splitlines()[-1])["returns"]
+    assert len(runs[".pt"]) == 3
+    np.testing.assert_allclose(runs[".pt"], runs[".onnx"], rtol=0.01)

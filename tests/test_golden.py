@@ -27,7 +27,7 @@ TOLERANCE = 1e-4  # float32 kernels differ by CPU at the 1e-6 level; a maths cha
 
 def _agent(algo: str) -> tuple[Agent, ReplayBuffer]:
     torch.manual_seed(0)
-    # The terms pinned to the paper's literal form (the defaults before issue 13's tuning), so that a change
+    # The terms pinned to the paper's literal form (the defaults before tuning), so that a change
     # of the defaults does not move these figures: they guard the maths, not the choice of settings.
     config = TrainConfig(algo=algo, hidden_dim=32, disc_hidden=(32, 24), batch_size=32, steps=10, ema_start=1,
                          policy_delay=2, lr_decay=True, disc_lr=3e-5, gp_weight=10.0, score_weight=1.0,

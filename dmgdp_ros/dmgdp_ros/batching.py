@@ -66,7 +66,7 @@ class Batching:
                 robot.inference_failed()
             errors = sum(r.counters["inference_errors"] for r in self.robots)
             self.get_logger().error(f"inference failed ({errors} so far), published the safe action "
-                                    f"({self.p['on_timeout']}): "
+                                    f"({self.p.on_timeout}): "
                                     f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
                                     throttle_duration_sec=WARN_EVERY_S)
             return

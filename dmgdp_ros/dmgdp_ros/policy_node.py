@@ -70,9 +70,8 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
         try:
             self.p = self._read_parameters()
         except BaseException:
-            # Destroy the half-built node now, before main shuts the context down: left to the garbage
-            # collector, its DDS participant outlived the context, and one such process spun at full
-            # CPU instead of exiting.
+            # destroyed now, before main shuts the context down: a DDS participant left to the garbage
+            # collector can outlive the context and keep the process from exiting
             self.destroy_node()
             raise
         self.runtime: PolicyRuntime | None = None
@@ -84,8 +83,8 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
         self._pending: list[Robot] = []  # fleet, event mode: robots whose new observation waits for the batch
         self._entities: list = []
         # The watchdog is a thread of its own on steady time (time.monotonic), not an executor callback:
-        # neither a stopped /clock nor a stuck inference can silence it. (rclpy's MultiThreadedExecutor
-        # would give it a thread too, but it multiplied the node's round trip: README, "Benchmarks".)
+        # neither a stopped /clock nor a stuck inference can silence it, and the executor stays the
+        # single-threaded one (the multi-threaded executor is slower: docs/sweeps-and-benchmarks.md)
         self._watchdog_stop = threading.Event()
         self._watchdog: threading.Thread | None = None
         self._loading: str | None = None  # the path the worker thread loads, if one does
@@ -136,11 +135,11 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
             self.get_logger().fatal(f"cannot configure: {exc}")
             return TransitionCallbackReturn.FAILURE
         self._create_entities()
-        fleet = f"{len(self.robots)} robots ({', '.join(p['robots'])}), " if p.robots else ""
+        fleet = f"{len(self.robots)} robots ({', '.join(p.robots)}), " if p.robots else ""
         self.get_logger().info(
             f"configured: {self.runtime.path} ({self.runtime.provenance['algo']}, obs {self.runtime.obs_dim}, "
-            f"act {self.runtime.act_dim}, K = {self.runtime.candidates}) in {p['mode']} mode: {fleet}"
-            f"{p['observation_topic']} -> {p['action_topic']}")
+            f"act {self.runtime.act_dim}, K = {self.runtime.candidates}) in {p.mode} mode: {fleet}"
+            f"{p.observation_topic} -> {p.action_topic}")
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
@@ -175,7 +174,7 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
                 for robot in self.robots:
                     robot.stop()
         if was_active:
-            self.get_logger().info(f"{why}: published the safe action ({self.p['on_timeout']})")
+            self.get_logger().info(f"{why}: published the safe action ({self.p.on_timeout})")
 
     # ------------------------------------------------------------------ set-up
     def _load_model(self, path: str, sha256: str = "") -> PolicyRuntime:
@@ -185,7 +184,7 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
                                 out_of_bounds=self.p.out_of_bounds)
         if self.p.candidates not in (0, runtime.candidates):
             raise ModelError(f"model {path} samples K = {runtime.candidates} candidates per action, "
-                             f"the candidates parameter asks for {self.p['candidates']}")
+                             f"the candidates parameter asks for {self.p.candidates}")
         named = self._named_action_joints()
         if runtime.action_joint_names and named and list(runtime.action_joint_names) != named:
             raise ModelError(f"model {path} commands the joints {list(runtime.action_joint_names)}, in this order; "
@@ -374,7 +373,7 @@ def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
     except (ModelError, ValueError) as exc:
         rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {exc}")
         return None, 1
-    if node.p["autostart"]:
+    if node.p.autostart:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             return node, 1  # on_configure logged why, as FATAL: nothing more to say
         node.trigger_activate()

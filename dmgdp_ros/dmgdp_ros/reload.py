@@ -69,7 +69,7 @@ class ModelReloads:
             candidate, reason = None, refuse
         if candidate is None:
             self.counters["reloads_refused"] += 1
-            message = f"model {path} refused, still serving {self.p['model_path']}: {reason}"
+            message = f"model {path} refused, still serving {self.p.model_path}: {reason}"
             self.get_logger().error(message)
         else:
             with self.lock:

@@ -278,7 +278,7 @@ class Robot:
             self.publish(self.safe_action())
             self.node.get_logger().warning(
                 f"{self.name + ': ' if self.name else ''}no valid observation for {age_s:.2f} s: repeating the safe "
-                f"action ({self.p['on_timeout']}) "
+                f"action ({self.p.on_timeout}) "
                 + ("until observations return" if self.p.auto_resume else "until ~/enable arms the node"))
         elif self.holding and self.last_action_time is not None and \
                 now - self.last_action_time >= self.command_period_s():
@@ -324,11 +324,11 @@ class Robot:
         if threshold is not None and self.last_ood is not None and not self.last_ood >= threshold:  # NaN too
             level, message = DiagnosticStatus.WARN, f"out of distribution: OOD score {self.last_ood:.3g} < {threshold:.3g}"
         if self.outside_bounds:
-            level, message = DiagnosticStatus.WARN, f"observation outside the model's bounds ({p['out_of_bounds']})"
+            level, message = DiagnosticStatus.WARN, f"observation outside the model's bounds ({p.out_of_bounds})"
         if node.active and not self.armed:
             level, message = DiagnosticStatus.WARN, "disarmed: repeating the safe action until ~/enable"
         if self.stale:
-            level, message = DiagnosticStatus.WARN, f"no observation for more than {p['observation_timeout_s']} s"
+            level, message = DiagnosticStatus.WARN, f"no observation for more than {p.observation_timeout_s} s"
         latency = np.percentile(self.latency_us, [50, 99]) if self.latency_us else (float("nan"),) * 2
         counters = self.counters + node.counters
         values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",

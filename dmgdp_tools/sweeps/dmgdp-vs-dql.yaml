@@ -1,4 +1,4 @@
-# Issue 13's comparison: DMGDP with the defaults chosen in reports/tuning-{,2-,3-}cpu-small against
+# The comparison: DMGDP with the defaults chosen in reports/tuning-{,2-,3-}cpu-small against
 # dql, on fresh seeds (tuning used seed 0), at least 30k gradient steps, 10 final evaluation episodes.
 # Both use TrainConfig's defaults: nothing here is tuned for one of them.
 #   dmgdp sweep dmgdp-vs-dql --sequential     (one worker per core; the trials are claimed, so start two)

@@ -1,4 +1,4 @@
-# Issue 14, item 3: the chain-free actor update (EDP's action approximation, actor_update: edp)
+# the chain-free actor update (EDP's action approximation, actor_update: edp)
 # against the full reverse chain, 30k steps, 2 seeds, halfcheetah-medium and hopper-medium, both
 # algorithms. The chain trials have the names, settings and seeds of dmgdp-vs-dql's: copy its finished
 # trial folders into runs/sweeps/edp-vs-chain/runs/ first and the workers pass them by.

@@ -1,4 +1,4 @@
-# Issue 19: offline RL on a goal-reaching, sparse-reward task of our own making (Minari's
+# offline RL on a goal-reaching, sparse-reward task of our own making (Minari's
 # D4RL/pointmaze datasets cannot be downloaded here). The dataset is made first (runs/, git-ignored):
 #   dmgdp collect --env PointMaze_UMaze-v3 --controller waypoint --dataset-id pointmaze/umaze-v0 \
 #       --transitions 1000000 --root runs/datasets/maze      # BFS waypoints + PD, action noise 0.5

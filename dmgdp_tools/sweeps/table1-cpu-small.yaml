@@ -1,6 +1,6 @@
 # Table 1 in miniature: what fits this 2-core CPU in about an hour (2 trials at a time).
 name: table1-cpu-small
-# The PointMaze row (issue 19; sparse reward, our own data, reports/pointmaze-cpu-small) needs its
+# The PointMaze row (sparse reward, our own data, reports/pointmaze-cpu-small) needs its
 # dataset made first: dmgdp collect --env PointMaze_UMaze-v3 --controller waypoint \
 #     --dataset-id pointmaze/umaze-v0 --transitions 1000000 --root runs/datasets/maze
 # (reports/table1-cpu-small predates that row: it has the two locomotion datasets only).

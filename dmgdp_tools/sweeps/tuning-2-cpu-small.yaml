@@ -1,4 +1,4 @@
-# Issue 13, tuning round 2, from round 1's diagnostics: in dmgdp-A the batch confidence ratio sat at
+# tuning round 2, from round 1's diagnostics: in dmgdp-A the batch confidence ratio sat at
 # its floor 0.5, so the BC term had half of dql's weight, and the S_D term's gradient was about half
 # of the Q term's. Is the gain over dql the discriminator's, or only a lighter BC term? Two dql
 # settings with lambda = 0.5 against two dmgdp-A settings whose ratio cannot go below 1 (BC never

@@ -1,4 +1,4 @@
-# Issue 13, tuning round 3: the learning-rate schedule for both algorithms. Round 1 tried a constant
+# tuning round 3: the learning-rate schedule for both algorithms. Round 1 tried a constant
 # learning rate for dql only (dql-constlr: +11 on halfcheetah-medium); the two leading settings of
 # rounds 1-2 (every-step actor update) get it here, one trial each per dataset, tuning seed 0, the
 # same budget. Together with rounds 1 and 2, each algorithm has had 7 trials.

@@ -1,4 +1,4 @@
-# Issue 13, tuning round 4: the control round 3 left open. With the chosen defaults the batch
+# tuning round 4: the control round 3 left open. With the chosen defaults the batch
 # confidence ratio sits at its floor 0.5, so dmgdp's BC term weighs half of dql's. Is its lead on
 # halfcheetah-medium the discriminator's, or only the lighter BC term? dql with lambda 0.5 (the BC
 # weight dmgdp effectively has) against dmgdp whose ratio cannot fall below 1 (BC never lighter than

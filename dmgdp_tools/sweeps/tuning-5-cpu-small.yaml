@@ -1,4 +1,4 @@
-# Issue 13, tuning round 5 (not yet run): the experiment reports/dmgdp-vs-dql's notes leave open. With
+# tuning round 5 (not yet run): the experiment reports/dmgdp-vs-dql's notes leave open. With
 # the defaults, dmgdp ends below dql on halfcheetah-medium and -medium-replay at 30k steps, its
 # confidence ratio at the floor and S_D standing in for half of the BC term. Is S_D's weight the
 # reason? dmgdp at S_D weights 0.03 and 0.3 (default 0.1), and, for the same tuning budget, dql at

@@ -1,4 +1,4 @@
-# Issue 13, tuning round 6 (not yet run): the pair D sees. reports/disc-probe found that with the
+# tuning round 6 (not yet run): the pair D sees. reports/disc-probe found that with the
 # data successor (s', a') as the second pair, D judges actions by inverse dynamics and S_D pulls pi(s)
 # towards the logged action: a second, stricter BC. `disc_pair: neighbour` gives D the nearest state
 # of another episode instead (Prop. 3's neighbouring pair, without the dynamics). For the same

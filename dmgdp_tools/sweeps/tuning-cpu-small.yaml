@@ -1,4 +1,4 @@
-# Issue 13, tuning round 1: four dmgdp settings against four dql settings (the same budget), on the
+# tuning round 1: four dmgdp settings against four dql settings (the same budget), on the
 # tuning seed 0, at the budget of table1-cpu-small. Defaults are chosen here; fresh seeds report them.
 #   dmgdp         the paper's terms as implemented (gp 10, S_D weight 1, per-sample ratio, D lr 3e-5)
 #   dmgdp-public  the authors' public code's three settings: S_D weight 0.01, gp 0.5, batch ratio

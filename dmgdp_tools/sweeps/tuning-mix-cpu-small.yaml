@@ -1,4 +1,4 @@
-# Issue 13, tuning on a mixture: the leading setting of each algorithm after rounds 1-3, on data from
+# tuning on a mixture: the leading setting of each algorithm after rounds 1-3, on data from
 # two policies of clearly different quality, where a policy that models several modes should gain most.
 # The dataset is made here first (runs/datasets, git-ignored), by these commands:
 #   export MINARI_DATASETS_PATH=$PWD/runs/datasets
