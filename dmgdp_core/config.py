@@ -144,11 +144,14 @@ class TrainConfig:
     eval_episodes: int = 10
     # K: actions sampled per served action, the one of highest min(Q'_1, Q'_2) taken
     # (agent.select_candidate). Training evaluation, `dmgdp eval` and `dmgdp export` read it here.
-    candidates: int = 50
+    # Unset: 50 for the chain (Diffusion-QL's), 1 for a one-step student (one pass, no critic).
+    candidates: int | None = None
     log_every: int = 1_000
     checkpoint_every: int = 10_000
 
     def __post_init__(self) -> None:
+        if self.candidates is None:
+            self.candidates = 1 if self.actor == "onestep" else 50
         if self.precision not in PRECISIONS:
             raise ValueError(f"unknown precision {self.precision!r}; choose one of {PRECISIONS}")
         if self.sampler not in SAMPLERS:
@@ -270,6 +273,8 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
         if not sep or key not in fields:
             raise ValueError(f"bad override {pair!r}: expected key=value with key in {sorted(fields)}")
         default = getattr(TrainConfig, key, None)
+        if default is None and "int" in str(fields[key].type):  # an optional integer (candidates)
+            default = 0
         out[key] = _parse_value(raw, default, key)
     return out
 
