@@ -1,20 +1,22 @@
 """The ONNX model contract: input/output names and shapes, and metadata keys.
 
-Imported by both the exporter and the runtime, and nothing else: numpy-free and torch-free.
+The bottom of the runtime package: it imports nothing. The exporter writes what it says, the runtime
+checks and serves it, the tools and tests read it.
 
 Inputs (float32):
   observation       [B, obs_dim]               raw environment observation
-  noise             [B, K, N + 1, act_dim]     slot 0 is a^N, slot k the z of reverse step N - k + 1
+  noise             [B, K, N + 1, act_dim]     slot 0 is a^N, slot k the z of reverse step N - k + 1;
+                                               a one-step model has N = 0: slot 0 is its z
   prev_observation  [B, obs_dim]               the previous step's observation (for the OOD score)
   prev_action       [B, act_dim]               the action taken at the previous step, environment units
 Outputs (float32):
   action     [B, act_dim]   chosen action, clipped to the environment's bounds
-  q_value    [B]            min(Q1, Q2) of the chosen action (0 for models without a critic selection)
+  q_value    [B]            min(Q1, Q2) of the chosen action (0 for a one-step model at K = 1: no critic)
   ood_score  [B]            how much the step looks like the training data, near 1 like it, near 0 not:
-                            where META_OOD_CALIBRATION is set, the smaller of two tail probabilities
-                            (of D on (prev_observation, prev_action, observation, action), and of the
-                            observation's distance to the training states); otherwise D itself (1
-                            where no D exists)
+                            where META_OOD_CALIBRATION is set, the smallest of the tail probabilities
+                            of D on (prev_observation, prev_action, observation, action), of the
+                            observation's and of the step's distance to the training data; otherwise
+                            D itself (1 where no D exists)
 """
 
 CONTRACT_VERSION = "1"
@@ -38,6 +40,12 @@ META_ACTION_LOW = "dmgdp.action_low"
 META_ACTION_HIGH = "dmgdp.action_high"
 META_N_TIMESTEPS = "dmgdp.n_timesteps"
 META_CANDIDATES = "dmgdp.candidates"
+# "chain" (the reverse chain of N steps; also when the key is absent) or "onestep" (one network pass, N = 0)
+META_FORM = "dmgdp.form"
+FORMS = ("chain", "onestep")
+# how one of the K candidates is chosen: the highest min(Q'_1, Q'_2) (agent.select_candidate)
+META_SELECTION = "dmgdp.selection"
+SELECTION = "argmax_min_q"
 META_ALGO = "dmgdp.algo"
 META_DATASET_ID = "dmgdp.dataset_id"
 META_DATASET_SHA256 = "dmgdp.dataset_sha256"

@@ -107,6 +107,7 @@ class PolicyRuntime:
             self.act_dim = int(self.metadata[C.META_ACT_DIM])
             self.n_timesteps = int(self.metadata[C.META_N_TIMESTEPS])
             self.candidates = int(self.metadata[C.META_CANDIDATES])
+            self.form = self.metadata.get(C.META_FORM, "chain")
             self.action_low = np.asarray(json.loads(self.metadata[C.META_ACTION_LOW]), np.float32)
             self.action_high = np.asarray(json.loads(self.metadata[C.META_ACTION_HIGH]), np.float32)
             threshold = self.metadata.get(C.META_OOD_THRESHOLD)
@@ -125,6 +126,10 @@ class PolicyRuntime:
             raise ModelError(f"model {self.path}: observation bounds do not fit obs_dim = {self.obs_dim}")
         if self.ood_threshold is not None and not 0.0 <= self.ood_threshold <= 1.0:
             raise ModelError(f"model {self.path}: OOD threshold {self.ood_threshold} is not in [0, 1]")
+        if self.form not in C.FORMS or (self.form == "onestep") != (self.n_timesteps == 0) or self.n_timesteps < 0 \
+                or self.candidates < 1:
+            raise ModelError(f"model {self.path}: form {self.form!r} with N = {self.n_timesteps} and K = {self.candidates} "
+                             f"is not one this runtime serves (a chain with N >= 1 or a one-step model with N = 0, K >= 1)")
         self.precision = self.metadata.get(C.META_PRECISION, "fp32")
         if self.precision not in C.PRECISIONS:
             raise ModelError(f"model {self.path} has precision {self.precision!r}, this runtime serves {list(C.PRECISIONS)}")
@@ -218,7 +223,8 @@ class PolicyRuntime:
     def provenance(self) -> dict[str, str]:
         keys = (C.META_ALGO, C.META_DATASET_ID, C.META_ENV_ID, C.META_TRAINING_STEPS, C.META_EVAL_SCORE,
                 C.META_CHECKPOINT_SHA256)
-        return {**{k.split(".", 1)[1]: self.metadata.get(k, "") for k in keys}, "model_sha256": self.sha256}
+        return {**{k.split(".", 1)[1]: self.metadata.get(k, "") for k in keys}, "form": self.form,
+                "candidates": str(self.candidates), "model_sha256": self.sha256}
 
     # ------------------------------------------------------------------ acting
     def _as_batch(self, name: str, value, dim: int) -> np.ndarray:

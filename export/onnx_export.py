@@ -28,7 +28,7 @@ from torch import nn
 from dmgdp_core.agent import select_candidate
 from dmgdp_core.checkpoint import agent_from_checkpoint, atomic_write
 from dmgdp_core.data import DatasetError, Normalizer, load_dataset
-from dmgdp_core.policies import DiffusionPolicy
+from dmgdp_core.policies import DiffusionPolicy, OneStepPolicy
 from dmgdp_runtime.rollout import actuated_joint_names
 from dmgdp_runtime.scores import reference_scores
 
@@ -110,26 +110,10 @@ def _reverse_step(g: GraphBuilder, sched, a: str, pre: str, tail: list[nn.Linear
     return mean, float(sched.posterior_sigma[k])
 
 
-def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidates: int):
-    """The ONNX GraphProto of the policy. Only diffusion actors export (their chain is the product)."""
-    actor = agent.actor
-    if not isinstance(actor, DiffusionPolicy):
-        raise ExportError(f"only diffusion policies export; this checkpoint's algo is {agent.config.algo!r}")
-    g = GraphBuilder()
-    obs_dim, act_dim, n = agent.obs_dim, agent.act_dim, actor.n_timesteps
-    k = candidates
-    center, half = action_scale(action_low, action_high)
-
-    # normalisation in
-    obs_n = g.op("Mul", g.op("Sub", C.OBSERVATION, g.const(normalizer.obs_mean)), g.const(1.0 / normalizer.obs_std))
-    obs_k = obs_n if k == 1 else g.op("Reshape", g.op("Tile", g.op("Unsqueeze", obs_n, g.const([1])),
-                                                        g.const([1, k, 1])), g.const([-1, obs_dim]))
-    noise = g.op("Reshape", C.NOISE, g.const([-1, n + 1, act_dim]))
-    slots = g.op("Split", noise, g.const([1] * (n + 1)), axis=1, n_out=n + 1)
-    slots = [g.op("Squeeze", s, g.const([1])) for s in slots]
-
-    # the unrolled reverse chain, Eq. 10
-    den = actor.denoiser
+def _chain_actions(g: GraphBuilder, actor: DiffusionPolicy, obs_k: str, slots: list[str], obs_dim: int,
+                   act_dim: int) -> str:
+    """The unrolled reverse chain, Eq. 10 (or its posterior form), from slot 0's a^N."""
+    den, n = actor.denoiser, actor.n_timesteps
     layers = _linear_layers(den.body)
     first = layers[0]
     w_a, w_t, w_s = torch.split(first.weight.detach().double(), [act_dim, den.time_mlp[-1].out_features, obs_dim], 1)
@@ -144,23 +128,59 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
         a, sigma = _reverse_step(g, sched, a, pre, layers[1:], i)
         if sigma > 0:
             a = g.op("Add", a, g.op("Mul", slots[slot], g.const(sigma)))
-    a = g.op("Clip", a, g.const(-1.0), g.const(1.0))
+    return g.op("Clip", a, g.const(-1.0), g.const(1.0))
 
-    # Q of every candidate, and agent.select_candidate's rule in ONNX ops
-    critic = agent.critic_target
-    x = g.op("Concat", obs_k, a, axis=1)
-    q1 = g.mlp_tail(g.linear(x, _linear_layers(critic.q1)[0]), _linear_layers(critic.q1)[1:])
-    q2 = g.mlp_tail(g.linear(x, _linear_layers(critic.q2)[0]), _linear_layers(critic.q2)[1:])
-    q = g.op("Min", q1, q2)  # [B*K, 1]
-    if k == 1:
-        a_sel, q_sel = a, g.op("Squeeze", q, g.const([1]))
+
+def _onestep_actions(g: GraphBuilder, student: OneStepPolicy, obs_k: str, z: str) -> str:
+    """mu(s, z): one pass of the student's MLP over [z, s], clipped to the box."""
+    return g.op("Clip", g.mlp_tail(g.linear(g.op("Concat", z, obs_k, axis=1), _linear_layers(student.net)[0]),
+                                   _linear_layers(student.net)[1:]), g.const(-1.0), g.const(1.0))
+
+
+def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidates: int):
+    """The ONNX GraphProto of the policy that serves: the diffusion chain, or the one-step student.
+    Other actors do not export."""
+    served = agent.served
+    if not isinstance(served, (DiffusionPolicy, OneStepPolicy)):
+        raise ExportError(f"only diffusion policies and one-step students export; this checkpoint's algo is "
+                          f"{agent.config.algo!r}")
+    g = GraphBuilder()
+    obs_dim, act_dim = agent.obs_dim, agent.act_dim
+    n = served.n_timesteps if isinstance(served, DiffusionPolicy) else 0
+    k = candidates
+    center, half = action_scale(action_low, action_high)
+
+    # normalisation in
+    obs_n = g.op("Mul", g.op("Sub", C.OBSERVATION, g.const(normalizer.obs_mean)), g.const(1.0 / normalizer.obs_std))
+    obs_k = obs_n if k == 1 else g.op("Reshape", g.op("Tile", g.op("Unsqueeze", obs_n, g.const([1])),
+                                                        g.const([1, k, 1])), g.const([-1, obs_dim]))
+    noise = g.op("Reshape", C.NOISE, g.const([-1, n + 1, act_dim]))
+    if n == 0:
+        a = _onestep_actions(g, served, obs_k, g.op("Squeeze", noise, g.const([1])))
     else:
-        q_bk = g.op("Reshape", q, g.const([-1, k]))
-        idx = g.op("ArgMax", q_bk, axis=1, keepdims=1)  # [B, 1]
-        q_sel = g.op("Squeeze", g.op("GatherElements", q_bk, idx, axis=1), g.const([1]))
-        a_bk = g.op("Reshape", a, g.const([-1, k, act_dim]))
-        idx3 = g.op("Expand", g.op("Unsqueeze", idx, g.const([2])), g.op("Concat", g.op("Shape", idx), g.const([act_dim]), axis=0))
-        a_sel = g.op("Squeeze", g.op("GatherElements", a_bk, idx3, axis=1), g.const([1]))
+        slots = g.op("Split", noise, g.const([1] * (n + 1)), axis=1, n_out=n + 1)
+        a = _chain_actions(g, served, obs_k, [g.op("Squeeze", s, g.const([1])) for s in slots], obs_dim, act_dim)
+
+    # Q of every candidate, and agent.select_candidate's rule in ONNX ops; a one-step model at K = 1
+    # needs no critic (its q_value is 0)
+    if n == 0 and k == 1:
+        a_sel, q_sel = a, g.op("Mul", g.op("ReduceSum", a, g.const([1]), keepdims=0), g.const(0.0))
+    else:
+        critic = agent.critic_target
+        x = g.op("Concat", obs_k, a, axis=1)
+        q1 = g.mlp_tail(g.linear(x, _linear_layers(critic.q1)[0]), _linear_layers(critic.q1)[1:])
+        q2 = g.mlp_tail(g.linear(x, _linear_layers(critic.q2)[0]), _linear_layers(critic.q2)[1:])
+        q = g.op("Min", q1, q2)  # [B*K, 1]
+        if k == 1:
+            a_sel, q_sel = a, g.op("Squeeze", q, g.const([1]))
+        else:
+            q_bk = g.op("Reshape", q, g.const([-1, k]))
+            idx = g.op("ArgMax", q_bk, axis=1, keepdims=1)  # [B, 1]
+            q_sel = g.op("Squeeze", g.op("GatherElements", q_bk, idx, axis=1), g.const([1]))
+            a_bk = g.op("Reshape", a, g.const([-1, k, act_dim]))
+            idx3 = g.op("Expand", g.op("Unsqueeze", idx, g.const([2])),
+                        g.op("Concat", g.op("Shape", idx), g.const([act_dim]), axis=0))
+            a_sel = g.op("Squeeze", g.op("GatherElements", a_bk, idx3, axis=1), g.const([1]))
     g.nodes.append(g.helper.make_node("Identity", [q_sel], [C.Q_VALUE]))
     g.nodes.append(g.helper.make_node("Add", [g.op("Mul", a_sel, g.const(half)), g.const(center)], [C.ACTION]))
 
@@ -189,6 +209,11 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
     return g.helper.make_graph(g.nodes, "dmgdp_policy", inputs, outputs, g.initializers)
 
 
+def served_steps(agent) -> int:
+    """N of the served policy: the chain's reverse steps, 0 for a one-step student."""
+    return 0 if agent.student is not None else agent.actor.n_timesteps
+
+
 @torch.no_grad()
 def torch_reference(agent, normalizer: Normalizer, action_low, action_high, obs, noise, prev_obs, prev_act):
     """The same computation in torch eager, from the same checkpoint, in the agent's dtype
@@ -200,8 +225,11 @@ def torch_reference(agent, normalizer: Normalizer, action_low, action_high, obs,
     obs_n = (as_t(obs) - mean) / std
     b, k, n1, a_dim = noise.shape
     obs_k = obs_n.repeat_interleave(k, dim=0)
-    a = agent.actor.sample(obs_k, as_t(noise).reshape(b * k, n1, a_dim))
-    a_sel, q_sel = select_candidate(agent.critic_target.q_min(obs_k, a).view(b, k), a.view(b, k, a_dim))
+    a = agent.served.sample(obs_k, as_t(noise).reshape(b * k, n1, a_dim))
+    if agent.student is not None and k == 1:  # no critic: q_value 0
+        a_sel, q_sel = a, torch.zeros(b, dtype=dtype)
+    else:
+        a_sel, q_sel = select_candidate(agent.critic_target.q_min(obs_k, a).view(b, k), a.view(b, k, a_dim))
     if agent.discriminator is not None:
         prev_n = (as_t(prev_obs) - mean) / std
         prev_a = (as_t(prev_act) - center) / half
@@ -252,8 +280,9 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int |
     meta = {
         C.META_CONTRACT_VERSION: C.CONTRACT_VERSION, C.META_OBS_DIM: str(agent.obs_dim),
         C.META_ACT_DIM: str(agent.act_dim), C.META_ACTION_LOW: json.dumps(info["action_low"]),
-        C.META_ACTION_HIGH: json.dumps(info["action_high"]), C.META_N_TIMESTEPS: str(agent.actor.n_timesteps),
-        C.META_CANDIDATES: str(candidates), C.META_ALGO: payload["config"]["algo"], C.META_PRECISION: "fp32",
+        C.META_ACTION_HIGH: json.dumps(info["action_high"]), C.META_N_TIMESTEPS: str(served_steps(agent)),
+        C.META_CANDIDATES: str(candidates), C.META_FORM: "onestep" if agent.student is not None else "chain",
+        C.META_SELECTION: C.SELECTION, C.META_ALGO: payload["config"]["algo"], C.META_PRECISION: "fp32",
         C.META_DATASET_ID: info["dataset_id"], C.META_DATASET_SHA256: info["sha256"],
         C.META_ENV_ID: info.get("env_id") or "", C.META_TRAINING_STEPS: str(payload["step"]),
         C.META_EVAL_SCORE: str(eval_summary.get("normalized_score_mean", "")),
@@ -346,7 +375,7 @@ def calibrate_ood_score(model: str | Path, out: str | Path | None = None) -> dic
 
 def verify_model(model_bytes: bytes, agent, normalizer, info, candidates: int, samples: int) -> float:
     rng = np.random.default_rng(0)
-    obs_dim, act_dim, n = agent.obs_dim, agent.act_dim, agent.actor.n_timesteps
+    obs_dim, act_dim, n = agent.obs_dim, agent.act_dim, served_steps(agent)
     obs = (normalizer.obs_mean + normalizer.obs_std * rng.standard_normal((samples, obs_dim))).astype(np.float32)
     prev = (normalizer.obs_mean + normalizer.obs_std * rng.standard_normal((samples, obs_dim))).astype(np.float32)
     prev_act = rng.uniform(info["action_low"], info["action_high"], (samples, act_dim)).astype(np.float32)
