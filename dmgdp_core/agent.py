@@ -75,7 +75,9 @@ class Agent(nn.Module):
         # graph. With a one-step student, the student's pairs (one pass each) are what D judges.
         student = self._student_pairs(batch, update_actor) if self.student is not None else None
         fake = fake_pair = None
-        if spec.use_discriminator:
+        if spec.use_discriminator and "discriminator" in cfg.frozen:
+            fake, fake_pair = student[1].clamp(-1, 1), student[2].clamp(-1, 1)
+        elif spec.use_discriminator:
             if student is not None and cfg.student_disc:
                 fake, fake_pair = student[1].clamp(-1, 1), student[2].clamp(-1, 1)
             else:
@@ -83,13 +85,17 @@ class Agent(nn.Module):
                     fake, fake_pair = self._sample_pairs(batch)
             metrics.update(self._update_discriminator(batch, fake.detach(), fake_pair.detach()))
 
-        critic_metrics, q_data = self._update_critic(batch)
-        metrics.update(critic_metrics)
+        if "critic" in cfg.frozen:
+            q_data = self.critic.q1_value(batch.obs, batch.act).detach()
+        else:
+            critic_metrics, q_data = self._update_critic(batch)
+            metrics.update(critic_metrics)
 
         if update_actor and student is None:
             metrics.update(self._update_actor(batch, fake, fake_pair, q_data))
         elif update_actor:
-            metrics.update(self._update_teacher(batch, fake, fake_pair))
+            if "teacher" not in cfg.frozen:
+                metrics.update(self._update_teacher(batch, fake, fake_pair))
             metrics.update(self._update_student(batch, student, q_data))
 
         self._update_targets()

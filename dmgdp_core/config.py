@@ -39,7 +39,8 @@ CONFIDENCE_FORMS = ("sample", "batch")
 Q_TERMS = ("paper", "diffusion_ql")
 ACTOR_UPDATES = ("chain", "edp")
 DISC_PAIRS = ("successor", "neighbour")  # replay.ReplayBuffer
-ACTORS = ("chain", "onestep")  # what serves: the diffusion chain, or a one-step student distilled from it
+ACTORS = ("chain", "onestep")
+FREEZABLE = ("teacher", "discriminator", "critic")  # what serves: the diffusion chain, or a one-step student distilled from it
 DISTILL_SAMPLERS = ("ddim", "stochastic")
 RENAMED = {"eval_candidates": "candidates"}  # config keys of files written under an older name
 
@@ -110,6 +111,11 @@ class TrainConfig:
     # dmgdp with a student: D judges the student's pairs and S_D enters the student's loss (the
     # teacher's confidence ratio then reads D on the student's actions); false: D judges the teacher's
     student_disc: bool = True
+    # networks that keep the weights they start with: "teacher", "discriminator", "critic" (`dmgdp
+    # distill` freezes the teacher and D of a finished checkpoint and trains a student beside them)
+    frozen: tuple[str, ...] = ()
+    # the sha256 of the checkpoint whose networks this run started from ("": trained from scratch)
+    init_sha256: str = ""
     max_q_backup: bool = False  # antmaze: target from the max over `backup_samples` actions
     backup_samples: int = 10
     reward_scale: float = 1.0  # r <- (r + reward_shift) * reward_scale (antmaze: shift -0.5, scale 4)
@@ -184,6 +190,10 @@ class TrainConfig:
         if self.actor == "onestep" and (self.spec.policy != "diffusion" or self.actor_update != "chain"):
             raise ValueError(f"actor 'onestep' needs a diffusion teacher and actor_update 'chain'; {self.algo!r} has a "
                              f"{self.spec.policy!r} policy, actor_update {self.actor_update!r}")
+        self.frozen = tuple(str(name) for name in self.frozen)
+        if not set(self.frozen) <= set(FREEZABLE) or (self.frozen and self.actor != "onestep"):
+            raise ValueError(f"frozen takes {FREEZABLE} with actor 'onestep' (something must learn), got "
+                             f"{self.frozen!r} with actor {self.actor!r}")
         if self.distill_sampler not in DISTILL_SAMPLERS:
             raise ValueError(f"unknown distill_sampler {self.distill_sampler!r}; choose one of {DISTILL_SAMPLERS}")
         if not self.distill_weight >= 0.0:
@@ -289,8 +299,10 @@ def _parse_value(raw: str, default: Any, key: str) -> Any:
             return int(float(raw)) if re.fullmatch(r"[\d.e+]+", raw) else int(raw)
         if isinstance(default, float):
             return float(raw)
-        if isinstance(default, tuple):
+        if isinstance(default, tuple) and key == "disc_hidden":
             return tuple(int(v) for v in raw.split(","))
+        if isinstance(default, tuple):
+            return tuple(v.strip() for v in raw.split(",") if v.strip())
     except ValueError:
         raise ValueError(f"bad value for {key}: {raw!r} (expected {type(default).__name__})") from None
     return raw

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import random
 import time
@@ -40,7 +41,7 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, out_dir: str | Path, resume: bool = False,
                  data: tuple[Transitions, DatasetInfo] | None = None, progress: bool = True,
-                 on_eval: Callable[[int, dict], None] | None = None):
+                 on_eval: Callable[[int, dict], None] | None = None, init_from: str | Path | None = None):
         self.config, self.out_dir, self.progress, self.on_eval = config, Path(out_dir), progress, on_eval
         self.ckpt_path = self.out_dir / CHECKPOINT_NAME
         if self.ckpt_path.exists() and not resume:
@@ -58,6 +59,8 @@ class Trainer:
         self.last_eval: dict | None = None  # the latest evaluation summary, saved in checkpoints
         if resume and self.ckpt_path.exists():
             self._resume()
+        elif init_from is not None:
+            self._init_from(Path(init_from))
 
     # ------------------------------------------------------------------ resume
     def _resume(self) -> None:
@@ -77,6 +80,22 @@ class Trainer:
         self.last_eval = payload.get("eval")
         self._truncate_csv(self.out_dir / "metrics.csv", self.start_step)
         self._truncate_csv(self.out_dir / "eval.csv", self.start_step)
+
+    def _init_from(self, path: Path) -> None:
+        """Start from a finished checkpoint's networks (its teacher, critics, D): same dataset, and the
+        sha256 the config names. The student, new here, starts fresh."""
+        payload = load_checkpoint(path)
+        sha256 = hashlib.sha256(path.read_bytes()).hexdigest()
+        if sha256 != self.config.init_sha256:
+            raise CheckpointError(f"{path} has sha256 {sha256[:12]}, the config names {self.config.init_sha256[:12]}")
+        if payload["dataset"]["sha256"] != self.info.sha256:
+            raise CheckpointError(f"{path} was trained on another copy of {self.info.dataset_id}")
+        source = TrainConfig.from_dict(payload["config"])
+        teacher = Agent(source, self.info.obs_dim, self.info.act_dim)
+        teacher.load_training_state(payload["agent"])
+        missing, unexpected = self.agent.load_state_dict(teacher.state_dict(), strict=False)
+        if unexpected or any(not k.startswith("student.") for k in missing):
+            raise CheckpointError(f"{path}'s networks do not fit this run: missing {missing}, unexpected {unexpected}")
 
     @staticmethod
     def _truncate_csv(path: Path, last_step: int) -> None:

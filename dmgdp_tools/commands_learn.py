@@ -41,6 +41,43 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _distill_args(sub) -> None:
+    p = sub.add_parser("distill", help="a one-step student for a finished chain checkpoint: its teacher and D "
+                       "frozen, the critics trained on with the student's targets")
+    p.add_argument("checkpoint", help="a finished checkpoint.pt of a diffusion (chain) policy")
+    p.add_argument("--run-dir", dest="out", required=True, help="run folder of the student")
+    p.add_argument("--steps", type=int, default=30_000, help="gradient steps of the student")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--eval-every", type=int, help="steps between evaluations (0: none)")
+    p.add_argument("--eval-episodes", type=int)
+    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a TrainConfig field of the student's run, e.g. --set distill_weight=3")
+    p.set_defaults(func=_distill)
+
+
+def _distill(args: argparse.Namespace) -> int:
+    import hashlib
+
+    from dmgdp_core.checkpoint import CheckpointError, load_checkpoint
+    from dmgdp_core.config import TrainConfig, parse_overrides
+    from dmgdp_core.train import Trainer
+
+    source = TrainConfig.from_dict(load_checkpoint(args.checkpoint)["config"])
+    if source.actor != "chain" or source.spec.policy != "diffusion":
+        raise CheckpointError(f"{args.checkpoint} serves a {source.actor} {source.spec.policy} policy: "
+                              "distill takes a diffusion chain")
+    values = {**source.to_dict(), "actor": "onestep", "candidates": None, "frozen": ("teacher", "discriminator"),
+              "init_sha256": hashlib.sha256(open(args.checkpoint, "rb").read()).hexdigest(), "steps": args.steps,
+              **{k: v for k, v in (("seed", args.seed), ("eval_every", args.eval_every),
+                                   ("eval_episodes", args.eval_episodes)) if v is not None},
+              **parse_overrides(args.set)}
+    result = Trainer(TrainConfig.from_dict(values), args.out, resume=args.resume,
+                     init_from=None if args.resume else args.checkpoint).run()
+    print(json.dumps({"out": args.out, **result}))
+    return 0
+
+
 def _eval_args(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint (torch) or an exported .onnx model (its runtime)")
     p.add_argument("checkpoint", help="checkpoint.pt, or model.onnx (K and noise as exported; seeded by --seed)")
@@ -332,5 +369,5 @@ def _bench_train_step(args: argparse.Namespace) -> int:
 
 
 # (add_arguments) of each command, in `dmgdp --help` order; BENCHES: of each `dmgdp bench` command
-COMMANDS = [_train_args, _eval_args, _toy_args, _export_args, _quantize_args, _stamp_bounds_args, _calibrate_ood_args, _upgrade_checkpoint_args, _sweep_args, _report_args]
+COMMANDS = [_train_args, _distill_args, _eval_args, _toy_args, _export_args, _quantize_args, _stamp_bounds_args, _calibrate_ood_args, _upgrade_checkpoint_args, _sweep_args, _report_args]
 BENCHES = [_bench_train_step_args]

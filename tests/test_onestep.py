@@ -122,3 +122,22 @@ def test_the_one_step_export_serves_what_torch_computes(tmp_path, candidates):
         assert (q == 0).all() and gemms == 4 + 3
     else:
         assert gemms == 4 + 3 + 2 * 4
+
+
+def test_distill_trains_a_student_beside_the_frozen_teacher_and_d(hopper_model, datasets_root, tmp_path):
+    from tests.helpers import run_cli
+
+    source = hopper_model.parent / "run" / "checkpoint.pt"
+    run_cli("distill", str(source), "--run-dir", str(tmp_path / "student"), "--steps", "20", "--eval-every", "0",
+            "--set", "batch_size=32", "--set", "checkpoint_every=20", "--set", "log_every=10", env_root=datasets_root)
+    teacher, _ = agent_from_checkpoint(source)
+    student, payload = agent_from_checkpoint(tmp_path / "student" / "checkpoint.pt")
+    assert tuple(payload["config"]["frozen"]) == ("teacher", "discriminator")
+    for name in ("actor", "discriminator"):
+        for a, b in zip(getattr(teacher, name).parameters(), getattr(student, name).parameters()):
+            assert torch.equal(a, b), name
+    assert any(not torch.equal(a, b) for a, b in zip(teacher.critic.parameters(), student.critic.parameters()))
+    run_cli("export", str(tmp_path / "student" / "checkpoint.pt"), "--out", str(tmp_path / "s.onnx"), "--verify",
+            env_root=datasets_root)
+    runtime = PolicyRuntime(tmp_path / "s.onnx")
+    assert (runtime.form, runtime.candidates) == ("onestep", 1)
