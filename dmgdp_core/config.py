@@ -156,6 +156,13 @@ class TrainConfig:
     checkpoint_every: int = 10_000
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # integer fields take integers only (1.0 from YAML is 1; 1.9 is refused)
+            value = getattr(self, f.name)
+            if f.type in ("int", "int | None") and value is not None and not isinstance(value, bool):
+                if isinstance(value, float) and value.is_integer():
+                    setattr(self, f.name, int(value))
+                elif not isinstance(value, int):
+                    raise ValueError(f"{f.name} must be an integer, got {value!r}")
         if self.candidates is None:
             self.candidates = 1 if self.actor == "onestep" else 50
         if self.precision not in PRECISIONS:
@@ -296,7 +303,10 @@ def _parse_value(raw: str, default: Any, key: str) -> Any:
                 raise ValueError(raw)
             return raw.lower() in ("true", "1")
         if isinstance(default, int):
-            return int(float(raw)) if re.fullmatch(r"[\d.e+]+", raw) else int(raw)
+            number = float(raw)  # 1e5 and 100000 alike; 1.9 is no integer
+            if not number.is_integer():
+                raise ValueError(raw)
+            return int(number)
         if isinstance(default, float):
             return float(raw)
         if isinstance(default, tuple) and key == "disc_hidden":

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .config import TrainConfig
 from .networks import Denoiser, mlp
 from .schedule import VPSchedule
 
@@ -20,7 +21,7 @@ class DiffusionPolicy(nn.Module):
     """Conditional DDPM over actions with the VP schedule (Eq. 9, 10; loss Eq. 3)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, n_timesteps: int = 5,
-                 beta_min: float = 0.1, beta_max: float = 10.0, sampler: str = "literal"):
+                 beta_min: float = 0.1, beta_max: float = 10.0, sampler: str = TrainConfig.sampler):
         super().__init__()
         self.act_dim = act_dim
         self.schedule = VPSchedule(n_timesteps, beta_min, beta_max, sampler)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .config import SAMPLERS
+from .config import SAMPLERS, TrainConfig
 
 
 def vp_betas(n_timesteps: int, beta_min: float = 0.1, beta_max: float = 10.0) -> torch.Tensor:
@@ -35,7 +35,7 @@ class VPSchedule(nn.Module):
     """
 
     def __init__(self, n_timesteps: int = 5, beta_min: float = 0.1, beta_max: float = 10.0,
-                 sampler: str = "literal"):
+                 sampler: str = TrainConfig.sampler):
         super().__init__()
         if sampler not in SAMPLERS:
             raise ValueError(f"unknown sampler {sampler!r}; choose one of {SAMPLERS}")

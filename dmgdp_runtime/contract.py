@@ -65,6 +65,9 @@ META_OOD_THRESHOLD = "dmgdp.ood_threshold"  # default alarm threshold: the 1 % q
 # JSON {"low": [..], "high": [..]}: per-dimension observation bounds, the training data's min and max
 # widened by OBS_BOUNDS_MARGIN times their range on each side. Outside them the model knows nothing.
 META_OBS_BOUNDS = "dmgdp.observation_bounds"
+# set (to why) when a model was exported without its training data (`dmgdp export --unbounded`): it has
+# no observation bounds and no calibrated OOD score, and the node says so at start
+META_UNBOUNDED = "dmgdp.unbounded"
 # JSON [name, ..]: the joint each action dimension commands, in action order (optional: the simulator's
 # actuated joints, or the robot's as given at export). A node that names its joints must name these.
 META_ACTION_JOINT_NAMES = "dmgdp.action_joint_names"

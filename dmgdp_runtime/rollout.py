@@ -11,7 +11,7 @@ import numpy as np
 from .runtime import PolicyRuntime
 
 from .goals import flatten, observation_parts, register_envs, space_sizes
-from .scores import normalized_score
+from .scores import normalized_score, sample_std
 
 
 @dataclass
@@ -23,12 +23,12 @@ class EvalResult:
     successes: list[bool] | None = None  # goal-reaching tasks: the goal reached within the episode
 
     def summary(self) -> dict:
-        out = {"return_mean": float(np.mean(self.returns)), "return_std": float(np.std(self.returns)),
+        out = {"return_mean": float(np.mean(self.returns)), "return_std": sample_std(self.returns),
                "returns": self.returns, "lengths": self.lengths,
                "steps_per_s": sum(self.lengths) / self.seconds if self.seconds > 0 else None}
         if self.normalized is not None:
             out["normalized_score_mean"] = float(np.mean(self.normalized))
-            out["normalized_score_std"] = float(np.std(self.normalized))
+            out["normalized_score_std"] = sample_std(self.normalized)
         if self.successes is not None:
             out["success_rate"] = float(np.mean(self.successes))
         return out

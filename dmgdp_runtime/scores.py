@@ -47,3 +47,9 @@ def auroc(positive: np.ndarray, negative: np.ndarray) -> float:
         ranks[order[start:start + count]] = start + (count + 1) / 2.0
     u = ranks[:len(positive)].sum() - len(positive) * (len(positive) + 1) / 2.0
     return float(u / (len(positive) * len(negative)))
+
+
+def sample_std(values) -> float:
+    """The sample standard deviation (ddof 1), what every reported +- is; 0.0 for fewer than two values."""
+    values = np.asarray(values, dtype=np.float64)
+    return float(values.std(ddof=1)) if values.size > 1 else 0.0

@@ -24,6 +24,7 @@ from dmgdp_runtime.runtime import PolicyRuntime
 
 from .bag import META_ENV_ID, META_MODEL_SHA256, META_SEED, META_TRANSITION_TOPIC, BagRecorder
 from dmgdp_runtime.node_params import ros_args
+from dmgdp_runtime.scores import sample_std
 from dmgdp_runtime.processes import loopback_ros_env, start_child, stop_process
 from dmgdp_runtime.rollout import evaluate_model
 
@@ -58,9 +59,9 @@ class ClosedLoopResult:
                 "failed_episodes": [{k: e[k] for k in ("episode", "return", "length", "reason")}
                                     for e in self.episodes if e["failed"]],
                 "return_mean": float(np.mean(returns)) if returns else None,
-                "return_std": float(np.std(returns)) if returns else None,
+                "return_std": sample_std(returns) if returns else None,
                 "normalized_score_mean": float(np.mean(scores)) if scores else None,
-                "normalized_score_std": float(np.std(scores)) if scores else None,
+                "normalized_score_std": sample_std(scores) if scores else None,
                 **{k: self.run.get(k) for k in ("rtt_p50_us", "rtt_p99_us", "rejected", "missed", "steps_per_s",
                                                 "mode", "env_id")},
                 **({"success_rate": float(np.mean([e["success"] for e in completed]))}

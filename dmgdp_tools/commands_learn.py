@@ -152,6 +152,9 @@ def _export_args(sub) -> None:
     p.add_argument("--no-ood-calibration", dest="calibrate_ood", action="store_false",
                    help="serve D itself as the OOD score, without the state's and the step's distances "
                         "and the tails (export/ood_calibration.py)")
+    p.add_argument("--unbounded", action="store_true",
+                   help="export without the training data (no observation bounds, no OOD calibration); "
+                        "without this flag an unreachable dataset is an error")
     p.add_argument("--action-joint-names", metavar="J1,J2,..",
                    help="the robot joint each action commands, in action order (default: the simulator's "
                         "actuated joints); a node that names its joints must name these")
@@ -163,7 +166,7 @@ def _export(args: argparse.Namespace) -> int:
 
     joints = [j.strip() for j in args.action_joint_names.split(",")] if args.action_joint_names else None
     report = export_checkpoint(args.checkpoint, args.out, candidates=args.candidates, verify=args.verify,
-                               action_joint_names=joints, calibrate_ood=args.calibrate_ood)
+                               action_joint_names=joints, calibrate_ood=args.calibrate_ood, unbounded=args.unbounded)
     diff = report.get("max_abs_action_diff")
     print(f"wrote {args.out}: {report['nodes']} nodes, K = {report['candidates']}"
           + (f", verified against torch: max |action diff| = {diff:.2e}" if diff is not None else ""))

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from dmgdp_core.plots import pyplot
+from dmgdp_runtime.scores import sample_std
 from .sweep import SESSIONS
 
 
@@ -80,16 +81,16 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
     columns = sorted({c for row in table.values() for c in row})
     md_rows, csv_rows = _table_rows(table, columns, "{:.1f}")
     lines = [f"# {title or sweep.get('name', sweep_dir.name)}", "", preamble, _setup_line(sweep, runs), "",
-             "Final D4RL-normalised score, mean ± std over seeds (n per cell in report.csv); best per row in bold.", "",
+             "Final D4RL-normalised score, mean ± sample std (ddof 1) over the n seeds of each cell; best per row in bold.", "",
              "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *md_rows, ""]
     if success:
         rows, _ = _table_rows(success, columns, "{:.0%}")
-        lines += ["Final success rate (the goal reached within the episode), mean ± std over seeds.", "",
+        lines += ["Final success rate (the goal reached within the episode), mean ± sample std (ddof 1) over n seeds.", "",
                   "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *rows, ""]
         for row in csv_rows:
             rates = success.get(row["dataset"], {}).get(row["column"])
             row.update(success_mean=f"{np.mean(rates):.3f}" if rates else "",
-                       success_std=f"{np.std(rates):.3f}" if rates else "")
+                       success_std=f"{sample_std(rates):.3f}" if rates else "")
     if missing:
         lines += [f"Not finished (left out): {', '.join(missing)}", ""]
     lines += _sessions_section(sweep_dir)
@@ -120,10 +121,10 @@ def _table_rows(table: dict[str, dict[str, list[float]]], columns: list[str],
             if not values:
                 cells.append("")
                 continue
-            text = f"{fmt.format(np.mean(values))} ± {fmt.format(np.std(values))}"
+            text = f"{fmt.format(np.mean(values))} ± {fmt.format(sample_std(values))} (n = {len(values)})"
             cells.append(f"**{text}**" if means[c] == best else text)
             csv_rows.append({"dataset": dataset, "column": c, "mean": f"{np.mean(values):.3f}",
-                             "std": f"{np.std(values):.3f}", "seeds": len(values)})
+                             "std": f"{sample_std(values):.3f}", "seeds": len(values)})
         md_rows.append(f"| {dataset} | " + " | ".join(cells) + " |")
     return md_rows, csv_rows
 
@@ -135,7 +136,7 @@ def _setup_line(sweep: dict, runs: list[dict]) -> str:
     return (f"Each trial: {config['steps']} gradient steps, then {config['eval_episodes']} evaluation episodes with "
             f"K = {config.get('candidates', config.get('eval_candidates'))} candidate actions; seeds {sweep.get('seeds', sorted({r['seed'] for r in runs}))}"
             + (f"; grid {sweep['grid']}" if sweep.get("grid") else "") + (f"; fixed {fixed}" if fixed else "")
-            + ". Every other setting is the `TrainConfig` preset of the dataset (each run's config.json).")
+            + ". A cell is the mean ± the sample std (ddof 1) over its n seeds. Every other setting is the `TrainConfig` preset of the dataset (each run's config.json).")
 
 
 def _sessions_section(sweep_dir: Path) -> list[str]:
@@ -201,7 +202,7 @@ def _plot_lambda(out: Path, runs: list[dict]) -> Path:
             if (r["dataset"], r["algo"]) == (dataset, algo) and r["final"] is not None:
                 by_lam[r["lam"]].append(r["final"])
         lams = sorted(by_lam)
-        ax.errorbar(lams, [np.mean(by_lam[x]) for x in lams], [np.std(by_lam[x]) for x in lams], marker="o",
+        ax.errorbar(lams, [np.mean(by_lam[x]) for x in lams], [sample_std(by_lam[x]) for x in lams], marker="o",
                     capsize=3, label=f"{algo} {dataset}")
     ax.set(xscale="log", xlabel="lambda", ylabel="normalised score", title="score against lambda (Figure 2)")
     lams = sorted({r["lam"] for r in runs})

@@ -240,10 +240,11 @@ def torch_reference(agent, normalizer: Normalizer, action_low, action_high, obs,
 
 
 def _training_data(dataset: str):
+    """(the training Transitions, None), or (None, why they cannot be loaded)."""
     try:
-        return load_dataset(dataset)[0]
-    except DatasetError:
-        return None
+        return load_dataset(dataset)[0], None
+    except DatasetError as exc:
+        return None, str(exc).splitlines()[0]
 
 
 def observation_bounds(observations: np.ndarray, margin: float = C.OBS_BOUNDS_MARGIN) -> dict:
@@ -256,11 +257,14 @@ def observation_bounds(observations: np.ndarray, margin: float = C.OBS_BOUNDS_MA
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int | None = None, verify: bool = False,
                       verify_samples: int = 64, tolerance: float = 1e-5,
-                      action_joint_names: list[str] | None = None, calibrate_ood: bool = True) -> dict:
+                      action_joint_names: list[str] | None = None, calibrate_ood: bool = True,
+                      unbounded: bool = False) -> dict:
     """Write the ONNX model atomically; with `verify`, compare it with torch first and refuse a mismatch.
     The action joint names default to the simulator's actuated joints (none where it cannot be made).
     With `calibrate_ood` (and the training data at hand), the OOD score is the calibrated one of
-    export/ood_calibration.py; without, it is D itself. `candidates` defaults to the checkpoint's K."""
+    export/ood_calibration.py; without, it is D itself. `candidates` defaults to the checkpoint's K.
+    Without the training data the export fails, unless `unbounded` asks for a model without observation
+    bounds and OOD calibration, which its metadata then says (C.META_UNBOUNDED)."""
     agent, payload = agent_from_checkpoint(checkpoint)
     candidates = agent.config.candidates if candidates is None else candidates
     if candidates < 1:
@@ -272,7 +276,11 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int |
     agent.eval()
     normalizer = Normalizer.from_dict(payload["normalizer"])
     graph = build_graph(agent, normalizer, info["action_low"], info["action_high"], candidates)
-    data = _training_data(payload["config"]["dataset"])
+    data, missing = _training_data(payload["config"]["dataset"])
+    if data is None and not unbounded:
+        raise ExportError(f"the training data of {checkpoint} cannot be loaded ({missing}); set MINARI_DATASETS_PATH "
+                          "to the folder that holds it, or pass --unbounded for a model without observation bounds "
+                          "and OOD calibration")
     model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", OPSET)],
                                    producer_name="dmgdp")
     model.ir_version = 8
@@ -294,6 +302,8 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int |
     }
     if joints:
         meta[C.META_ACTION_JOINT_NAMES] = json.dumps(joints)
+    if data is None:
+        meta[C.META_UNBOUNDED] = "exported without its training data: no observation bounds, no OOD calibration"
     if info.get("observation_parts"):
         meta[C.META_OBSERVATION_PARTS] = json.dumps(info["observation_parts"])
     if data is not None:

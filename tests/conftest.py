@@ -90,10 +90,10 @@ def node_models(tmp_path_factory):
     for name, algo, obs_dim, k in (("k4", "dmgdp", 7, 4), ("k1", "dmgdp", 7, 1), ("dql", "dql", 7, 1),
                                    ("obs5", "dmgdp", 5, 1)):
         paths[name] = root / f"{name}.onnx"
-        export_checkpoint(train_tiny(root / name, algo=algo, obs_dim=obs_dim), paths[name], candidates=k)
+        export_checkpoint(train_tiny(root / name, algo=algo, obs_dim=obs_dim), paths[name], candidates=k, unbounded=True)
     for name, joints in (("named", ["a0", "a1", "a2"]), ("renamed", ["a1", "a0", "a2"])):
         paths[name] = root / f"{name}.onnx"
-        export_checkpoint(root / "k1" / "checkpoint.pt", paths[name], action_joint_names=joints)
+        export_checkpoint(root / "k1" / "checkpoint.pt", paths[name], action_joint_names=joints, unbounded=True)
     (root / "corrupt.onnx").write_bytes(paths["k1"].read_bytes()[:500])
     paths["corrupt"] = root / "corrupt.onnx"
     return paths

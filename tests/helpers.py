@@ -34,7 +34,8 @@ def train_tiny(out, algo="dmgdp", obs_dim=7, sampler="literal", **overrides):
     t = synthetic_transitions(obs_dim, 3, size=3000, episode_len=100)
     info = DatasetInfo("synthetic/tiny", None, None, obs_dim, 3, [-2.0, -1.0, 0.0], [2.0, 1.0, 1.0], None, None,
                        30, 3000, "0" * 64)
-    cfg = TrainConfig(dataset="synthetic/tiny", algo=algo, steps=30, hidden_dim=32, disc_hidden=(32, 32),
-                      batch_size=64, eval_every=0, log_every=10, checkpoint_every=30, sampler=sampler, **overrides)
+    values = dict(dataset="synthetic/tiny", algo=algo, steps=30, hidden_dim=32, disc_hidden=(32, 32), batch_size=64,
+                  eval_every=0, log_every=10, checkpoint_every=30, sampler=sampler)
+    cfg = TrainConfig(**{**values, **overrides})
     Trainer(cfg, out, data=(t, info), progress=False).run()
     return out / "checkpoint.pt"

@@ -283,3 +283,19 @@ def test_disc_pair_chooses_the_second_pair_that_d_sees(pair):
 def test_an_unknown_disc_pair_is_refused():
     with pytest.raises(ValueError, match="disc_pair"):
         small_config("dmgdp", disc_pair="previous")
+
+
+@pytest.mark.parametrize("q_term", ["paper", "diffusion_ql"])
+@pytest.mark.parametrize("actor", ["chain", "onestep"])
+def test_logging_does_not_change_the_training_stream(q_term, actor, tmp_path):
+    """The diagnostics at each log row draw from a fork of the generators: a run logged at every step ends
+    with the same parameters as one logged every 20 (every random draw of training is the trainer's)."""
+    from tests.helpers import train_tiny
+
+    ends = []
+    for log_every in (1, 20):
+        ckpt = train_tiny(tmp_path / f"{log_every}", q_term=q_term, actor=actor, log_every=log_every)
+        ends.append(torch.load(ckpt, weights_only=True)["agent"]["modules"])
+    assert ends[0].keys() == ends[1].keys()
+    for name in ends[0]:
+        assert torch.equal(ends[0][name], ends[1][name]), name

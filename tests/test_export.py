@@ -22,7 +22,7 @@ def checkpoint(tmp_path_factory):
 @pytest.mark.parametrize("candidates", [1, 8])
 def test_onnx_matches_torch_on_the_same_noise(checkpoint, tmp_path, candidates):
     out = tmp_path / "policy.onnx"
-    report = export_checkpoint(checkpoint, out, candidates=candidates, verify=True)
+    report = export_checkpoint(checkpoint, out, candidates=candidates, verify=True, unbounded=True)
     assert report["max_abs_action_diff"] <= 1e-5
     agent, payload = agent_from_checkpoint(checkpoint)
     norm, info = Normalizer.from_dict(payload["normalizer"]), payload["dataset"]
@@ -44,7 +44,7 @@ def test_onnx_matches_torch_on_the_same_noise(checkpoint, tmp_path, candidates):
 @pytest.mark.parametrize("candidates", [1, 4])
 def test_the_posterior_sampler_exports_the_same_chain(tmp_path, candidates):
     ckpt = train_tiny(tmp_path / "run", sampler="posterior")
-    report = export_checkpoint(ckpt, tmp_path / "p.onnx", candidates=candidates, verify=True)
+    report = export_checkpoint(ckpt, tmp_path / "p.onnx", candidates=candidates, verify=True, unbounded=True)
     assert report["max_abs_action_diff"] <= 1e-5
     clips = [n for n in onnx.load(tmp_path / "p.onnx").graph.node if n.op_type == "Clip"]
     assert len(clips) == 5 + 1  # a^0 clipped at each of the N = 5 steps, then the action
@@ -52,7 +52,7 @@ def test_the_posterior_sampler_exports_the_same_chain(tmp_path, candidates):
 
 def test_k_candidates_pick_the_argmax_of_min_q(checkpoint, tmp_path):
     out = tmp_path / "k.onnx"
-    export_checkpoint(checkpoint, out, candidates=6)
+    export_checkpoint(checkpoint, out, candidates=6, unbounded=True)
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
     obs = rng.standard_normal((4, 7)).astype(np.float32)
@@ -60,7 +60,7 @@ def test_k_candidates_pick_the_argmax_of_min_q(checkpoint, tmp_path):
     feeds = {C.OBSERVATION: obs, C.PREV_OBSERVATION: obs, C.PREV_ACTION: np.zeros((4, 3), np.float32)}
     _, q_best, _ = session.run(None, {**feeds, C.NOISE: noise})
     single = tmp_path / "k1.onnx"
-    export_checkpoint(checkpoint, single, candidates=1)
+    export_checkpoint(checkpoint, single, candidates=1, unbounded=True)
     one = ort.InferenceSession(str(single), providers=["CPUExecutionProvider"])
     q_each = np.stack([one.run(None, {**feeds, C.NOISE: noise[:, j:j + 1]})[1] for j in range(6)], axis=1)
     np.testing.assert_allclose(q_best, q_each.max(axis=1), atol=1e-5)
@@ -68,7 +68,7 @@ def test_k_candidates_pick_the_argmax_of_min_q(checkpoint, tmp_path):
 
 def test_metadata_says_how_the_model_was_made(checkpoint, tmp_path):
     out = tmp_path / "m.onnx"
-    export_checkpoint(checkpoint, out, candidates=4)
+    export_checkpoint(checkpoint, out, candidates=4, unbounded=True)
     meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     assert set(C.REQUIRED_META) <= set(meta)
     assert meta[C.META_CONTRACT_VERSION] == C.CONTRACT_VERSION
@@ -88,12 +88,13 @@ def test_action_joint_names_come_from_the_simulator_or_the_caller(checkpoint, tm
     assert actuated_joint_names("HalfCheetah-v5") == ["bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"]
     assert actuated_joint_names("NoSuchEnv-v0") is None
     out = tmp_path / "named.onnx"
-    run_cli("export", str(checkpoint), "--out", str(out), "--candidates", "1", "--action-joint-names", "hip, knee,ankle")
+    run_cli("export", str(checkpoint), "--out", str(out), "--candidates", "1", "--action-joint-names", "hip, knee,ankle",
+            "--unbounded")
     meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     assert json.loads(meta[C.META_ACTION_JOINT_NAMES]) == ["hip", "knee", "ankle"]
     for joints in (["hip", "knee"], ["hip", "hip", "knee"]):
         with pytest.raises(ExportError, match="3 distinct names"):
-            export_checkpoint(checkpoint, tmp_path / "bad.onnx", action_joint_names=joints)
+            export_checkpoint(checkpoint, tmp_path / "bad.onnx", action_joint_names=joints, unbounded=True)
     assert not (tmp_path / "bad.onnx").exists()
 
 
@@ -101,12 +102,13 @@ def test_export_is_atomic_and_refuses_what_it_cannot_export(tmp_path):
     ckpt = train_tiny(tmp_path / "vae", algo="gaussian")
     out = tmp_path / "never.onnx"
     with pytest.raises(ExportError, match="only diffusion policies export"):
-        export_checkpoint(ckpt, out)
+        export_checkpoint(ckpt, out, unbounded=True)
     assert not out.exists() and not list(tmp_path.glob(".never.onnx*"))
 
 
 def test_export_cli_verifies(checkpoint, tmp_path):
-    proc = run_cli("export", str(checkpoint), "--out", str(tmp_path / "cli.onnx"), "--candidates", "3", "--verify")
+    proc = run_cli("export", str(checkpoint), "--out", str(tmp_path / "cli.onnx"), "--candidates", "3", "--verify",
+                   "--unbounded")
     assert json.loads(proc.stdout.strip().splitlines()[-1])["max_abs_action_diff"] <= 1e-5
     bad = run_cli("export", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.onnx"), check=False)
     assert bad.returncode == 2 and "missing.pt" in bad.stderr
@@ -114,13 +116,13 @@ def test_export_cli_verifies(checkpoint, tmp_path):
 
 def test_bench_inference_prints_json_last(checkpoint, tmp_path):
     model = tmp_path / "b.onnx"
-    export_checkpoint(checkpoint, model, candidates=2)
+    export_checkpoint(checkpoint, model, candidates=2, unbounded=True)
     proc = run_cli("bench", "inference", "--model", str(model), "--checkpoint", str(checkpoint), "--iters", "50")
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert {"onnx_p50_us", "onnx_p99_us", "torch_p50_us", "speedup"} <= set(result)
     assert result["onnx_p50_us"] > 0 and result["candidates"] == 2 and result["precision"] == "fp32"
     other = tmp_path / "k1.onnx"
-    export_checkpoint(checkpoint, other, candidates=1)
+    export_checkpoint(checkpoint, other, candidates=1, unbounded=True)
     both = json.loads(run_cli("bench", "inference", "--model", str(model), "--model", str(other), "--iters", "50")
                       .stdout.strip().splitlines()[-1])
     assert [m["candidates"] for m in both["models"]] == [2, 1] and both["models"][0]["speedup_vs_first"] == 1.0
@@ -138,7 +140,7 @@ def test_torch_evaluation_serves_what_the_export_serves_on_the_runtimes_noise(ch
     from dmgdp_runtime.runtime import PolicyRuntime
 
     out = tmp_path / "k5.onnx"
-    export_checkpoint(checkpoint, out, candidates=5)
+    export_checkpoint(checkpoint, out, candidates=5, unbounded=True)
     agent, payload = agent_from_checkpoint(checkpoint)
     agent.eval()
     info = payload["dataset"]
@@ -163,3 +165,15 @@ def test_eval_of_a_checkpoint_and_of_its_export_give_the_same_returns(hopper_mod
         runs[path.suffix] = json.loads(proc.stdout.strip().splitlines()[-1])["returns"]
     assert len(runs[".pt"]) == 3
     np.testing.assert_allclose(runs[".pt"], runs[".onnx"], rtol=0.01)
+
+
+def test_an_export_without_its_training_data_fails_unless_asked_for_an_unbounded_model(checkpoint, tmp_path):
+    """The synthetic checkpoint's dataset cannot be loaded: one line naming MINARI_DATASETS_PATH, exit 2, no
+    file; with --unbounded a model whose metadata says what it lacks."""
+    proc = run_cli("export", str(checkpoint), "--out", str(tmp_path / "m.onnx"), check=False)
+    assert proc.returncode == 2 and "MINARI_DATASETS_PATH" in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "m.onnx").exists()
+    run_cli("export", str(checkpoint), "--out", str(tmp_path / "m.onnx"), "--unbounded")
+    meta = {p.key: p.value for p in onnx.load(tmp_path / "m.onnx").metadata_props}
+    assert "no observation bounds" in meta[C.META_UNBOUNDED]
+    assert C.META_OBS_BOUNDS not in meta and C.META_OOD_CALIBRATION not in meta

@@ -126,7 +126,7 @@ def test_observation_parts_that_do_not_fit_the_model_are_refused(tmp_path):
     from export.onnx_export import export_checkpoint
 
     path = tmp_path / "flat.onnx"
-    export_checkpoint(train_tiny(tmp_path / "run"), path)
+    export_checkpoint(train_tiny(tmp_path / "run"), path, unbounded=True)
     model = onnx.load(path)
     onnx.helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props},
                                         C.META_OBSERVATION_PARTS: '[["observation", 4], ["desired_goal", 2]]'})

@@ -55,8 +55,8 @@ def models(tmp_path_factory):
     root = tmp_path_factory.mktemp("hostile")
     paths = {"k4": root / "k4.onnx", "k1": root / "k1.onnx"}
     ckpt = train_tiny(root / "run")
-    export_checkpoint(ckpt, paths["k4"], candidates=4)
-    export_checkpoint(ckpt, paths["k1"], candidates=1)
+    export_checkpoint(ckpt, paths["k4"], candidates=4, unbounded=True)
+    export_checkpoint(ckpt, paths["k1"], candidates=1, unbounded=True)
     base = onnx.load(str(paths["k1"]))
     bounds = json.dumps({"low": [-2.0] * OBS_DIM, "high": [2.0] * OBS_DIM})
     paths["bounded"] = edited(base, root / "bounded.onnx", **{C.META_OBS_BOUNDS: bounds})

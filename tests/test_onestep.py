@@ -100,7 +100,7 @@ def test_without_a_q_term_the_student_learns_the_teachers_map(buffer):
 def test_the_one_step_export_serves_what_torch_computes(tmp_path, candidates):
     ckpt = train_tiny(tmp_path / "run", actor="onestep")
     out = tmp_path / "m.onnx"
-    report = export_checkpoint(ckpt, out, candidates=candidates, verify=True)
+    report = export_checkpoint(ckpt, out, candidates=candidates, verify=True, unbounded=True)
     assert report["max_abs_action_diff"] <= 1e-5
     runtime = PolicyRuntime(out, seed=0, out_of_bounds="allow")
     assert (runtime.form, runtime.n_timesteps, runtime.candidates) == ("onestep", 0, candidates)

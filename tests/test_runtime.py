@@ -17,7 +17,7 @@ from tests.helpers import ROOT, train_tiny
 def model(tmp_path_factory):
     root = tmp_path_factory.mktemp("rt")
     path = root / "policy.onnx"
-    export_checkpoint(train_tiny(root / "run"), path, candidates=4)
+    export_checkpoint(train_tiny(root / "run"), path, candidates=4, unbounded=True)
     return path
 
 

@@ -60,7 +60,7 @@ def test_reverse_chain_with_the_exact_denoiser_returns_the_data_point():
 
 def test_reverse_chain_follows_eq10_step_by_step():
     torch.manual_seed(0)
-    policy = DiffusionPolicy(obs_dim=4, act_dim=2, hidden=32)
+    policy = DiffusionPolicy(obs_dim=4, act_dim=2, hidden=32, sampler="literal")  # Eq. 10 as written
     state = torch.randn(8, 4)
     noise = torch.randn(policy.noise_shape(8))
     s = policy.schedule

@@ -172,10 +172,10 @@ def test_the_report_gives_the_success_rate_of_goal_reaching_runs(tmp_path):
                                       f"50,1,0,5.0,0.1\n100,1,0,{finals[0]},{finals[1]}\n")
     report = write_report(sweep, out_dir=tmp_path / "out")
     table = (tmp_path / "out" / "report.md").read_text()
-    assert "| pointmaze/umaze-v0 | 10.0 ± 0.0 | **25.0 ± 5.0** |" in table
-    assert "Final success rate" in table and "| pointmaze/umaze-v0 | 50% ± 0% | **70% ± 10%** |" in table
+    assert "| pointmaze/umaze-v0 | 10.0 ± 0.0 (n = 1) | **25.0 ± 7.1 (n = 2)** |" in table  # ddof 1: 5 * sqrt(2)
+    assert "Final success rate" in table and "| pointmaze/umaze-v0 | 50% ± 0% (n = 1) | **70% ± 14% (n = 2)** |" in table
     rows = (tmp_path / "out" / "report.csv").read_text().splitlines()
-    assert rows[0] == "dataset,column,mean,std,seeds,success_mean,success_std" and rows[2].endswith(",0.700,0.100")
+    assert rows[0] == "dataset,column,mean,std,seeds,success_mean,success_std" and rows[2].endswith(",0.700,0.141")
     assert report["columns"] == ["bc", "dql"]
     curves = tmp_path / "out" / "curves_pointmaze_umaze-v0.png"  # score and success rate side by side
     assert str(curves) in report["plots"] and curves.stat().st_size > 0

@@ -41,6 +41,7 @@ from rclpy.task import Future
 from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
 
+from dmgdp_runtime import contract as C
 from dmgdp_runtime.dds import SHUTDOWN_GRACE_S, WARN_EVERY_S, exit_guard, keep_last_qos
 from dmgdp_runtime.goals import DESIRED_GOAL
 from dmgdp_runtime.node_params import RUNTIME_PARAMETERS, PolicyNodeParameters, typed
@@ -140,6 +141,10 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
             f"configured: {self.runtime.path} ({self.runtime.provenance['algo']}, obs {self.runtime.obs_dim}, "
             f"act {self.runtime.act_dim}, K = {self.runtime.candidates}) in {p.mode} mode: {fleet}"
             f"{p.observation_topic} -> {p.action_topic}")
+        unbounded = self.runtime.metadata.get(C.META_UNBOUNDED)
+        if unbounded:
+            self.get_logger().warning(f"{self.runtime.path} was {unbounded}: out_of_bounds {p.out_of_bounds!r} has no "
+                                      "bounds to check and the OOD score is D's alone")
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
