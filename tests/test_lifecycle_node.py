@@ -200,3 +200,29 @@ def test_an_observation_assembled_from_joint_states_and_odometry(ros, node_env, 
     finally:
         probe.close()
         assert node.stop(signal.SIGINT) == 0, node.log()
+
+
+def test_an_invalid_transition_and_a_parameter_of_an_unknown_type_are_refused_and_the_node_serves_on(
+        start, node_models):
+    """What a lifecycle manager sends after a restart (configure while active) and a ParameterValue of type
+    42: refused with a reason, logged, never a crash or a latched command: the node answers the next
+    observation."""
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterValue
+    from rcl_interfaces.srv import SetParameters, SetParametersAtomically
+
+    node, probe = start(model_path=node_models["k1"])
+    first = probe.request(OBS)
+    assert not transition(probe, Transition.TRANSITION_CONFIGURE)  # not valid in active
+    assert not transition(probe, 77)  # no such transition
+    assert state(probe) == State.PRIMARY_STATE_ACTIVE
+    bad = [ParameterMsg(name="model_path", value=ParameterValue(type=42))]
+    for service, srv_type in (("set_parameters", SetParameters), ("load_model", SetParameters)):
+        answer = _call(probe, srv_type, f"/policy_node/{service}", srv_type.Request(parameters=bad))
+        assert len(answer.results) == 1 and not answer.results[0].successful, service
+        assert answer.results[0].reason, service
+    atomic = _call(probe, SetParametersAtomically, "/policy_node/set_parameters_atomically",
+                   SetParametersAtomically.Request(parameters=bad))
+    assert not atomic.result.successful
+    assert node.alive()
+    assert probe.request(OBS).shape == first.shape
+    assert "Traceback" not in node.log()

@@ -48,6 +48,7 @@ from dmgdp_runtime.node_params import RUNTIME_PARAMETERS, PolicyNodeParameters, 
 from dmgdp_runtime.runtime import ModelError, PolicyRuntime
 
 from .batching import Batching
+from .guards import guard_services
 from .observations import JointStateReader, from_multi_array
 from .reload import ModelReloads
 from .robot import NOT_ACTIVE, Robot
@@ -96,6 +97,7 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self.create_timer(self.p.diagnostics_period_s, self._on_diagnostics)
+        guard_services(self)  # the lifecycle and parameter services
 
     def _read_parameters(self) -> PolicyNodeParameters:
         values = {}
@@ -250,6 +252,7 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
             self._batch_timer = self.create_timer(p.batch_window_s, self._flush)
             self._batch_timer.cancel()
             self._entities.append(self._batch_timer)
+        guard_services(self)
         tick = min(p.observation_timeout_s / 5.0, WATCHDOG_TICK_S)
         self._watchdog_stop.clear()
         self._watchdog = threading.Thread(target=self._watchdog_loop, args=(tick,), name="watchdog", daemon=True)
@@ -384,12 +387,21 @@ def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
         node.trigger_activate()
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    code = 0
     while not stop.is_set():
-        executor.spin_once(timeout_sec=SPIN_PERIOD_S)
-    node.stop_serving("stopped by a signal")
+        try:
+            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+        except Exception as exc:  # a timer's or a subscription's failure: the safe action, then the end
+            node.stop_serving(f"a callback raised {type(exc).__name__}")
+            node.get_logger().fatal(f"stopping: a callback raised {type(exc).__name__}: "
+                                    f"{str(exc).splitlines()[0] if str(exc) else 'no message'}")
+            code = 1
+            break
+    if code == 0:
+        node.stop_serving("stopped by a signal")
     node.destroy_entities()  # the watchdog thread ends before the node and the context go
     executor.shutdown(timeout_sec=SHUTDOWN_GRACE_S / 2)
-    return node, 0
+    return node, code
 
 
 if __name__ == "__main__":
