@@ -23,7 +23,7 @@ MAX_QOS_DEPTH = 1000
 MAX_PERIOD_S = 3600.0
 MAX_RATE_HZ = 10_000.0
 ROBOT_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")  # one ROS namespace token
-RUNTIME_PARAMETERS = ("model_path", "model_sha256")  # the only ones that may change while the node runs
+RUNTIME_PARAMETERS = ("model_path",)  # the only one that may change while the node runs
 
 
 def _doc(text: str) -> dict:
@@ -43,7 +43,8 @@ class PolicyNodeParameters:
         "fleet, event mode: how long a robot's new observation may wait for the others' to share one "
         'inference (at once when every armed robot has one); 0: each robot on its own, >= 0'))
     model_sha256: str = field(default='', metadata=_doc(
-        "when set, the model file's sha256 must equal it (start-up and reloads; the model card lists it)"))
+        "the pin: when set, every model the node serves must have this sha256 (start-up and reloads; the model "
+        "card lists it); read-only while the node runs"))
     autostart: bool = field(default=True, metadata=_doc(
         'configure and activate at start; false: wait for a lifecycle manager'))
     observation_topic: str = field(default='observation', metadata=_doc(

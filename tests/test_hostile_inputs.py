@@ -146,7 +146,7 @@ rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from tests.ros_helpers import NodeProcess, load_model, params  # noqa: E402
+from tests.ros_helpers import NodeProcess, get_parameter, load_model, params, set_parameters  # noqa: E402
 
 OBS = np.linspace(-1.0, 1.0, 7)
 
@@ -212,19 +212,25 @@ def test_a_model_that_fails_its_own_checks_never_starts(node_env, models, tmp_pa
     assert message in node.log() and "Traceback" not in node.log()
 
 
-def test_an_integer_rate_is_a_rate_and_a_pinned_model_reloads_only_with_its_hash(start, models):
+def test_an_integer_rate_is_a_rate_and_a_pinned_node_refuses_every_other_file(start, models):
     pinned = PolicyRuntime(models["k1"]).sha256
+    other = PolicyRuntime(models["k4"]).sha256
     node, probe = start(model_path=models["k1"], model_sha256=pinned, mode="timer", rate_hz=5)
     probe.send(OBS)
     probe.wait_actions(2)  # 5 Hz, not 5 kHz: two commands take 0.2 s to 0.4 s
-    ok, reason = load_model(probe, models["k4"])  # another file under the old pin
+    ok, reason = load_model(probe, models["k4"])  # another file under the pin
     assert not ok and "sha256" in reason
-    ok, reason = load_model(probe, models["k7"])
+    ok, reason = load_model(probe, models["k4"], sha256=other)  # naming its own hash does not lift the pin
+    assert not ok and "pinned" in reason
+    ok, reason = set_parameters(probe, model_sha256="")  # the pin is read-only while the node runs
     assert not ok
-    ok, reason = load_model(probe, models["k4"], sha256=PolicyRuntime(models["k4"]).sha256)
+    ok, reason = load_model(probe, models["k4"])
+    assert not ok and "sha256" in reason
+    assert get_parameter(probe, "model_sha256") == pinned and get_parameter(probe, "model_path") == str(models["k1"])
+    ok, reason = load_model(probe, models["k1"], sha256=pinned)  # the pinned file itself reloads
     assert ok, reason
     status = probe.status_where(lambda v: v["reloads"] == "1")
-    assert status["model.model_sha256"] == PolicyRuntime(models["k4"]).sha256 and status["reloads_refused"] == "2"
+    assert status["model.model_sha256"] == pinned and status["reloads_refused"] == "2"
 
 
 def test_metadata_lies_are_refused_on_reload_and_the_node_keeps_serving(start, models):

@@ -28,13 +28,17 @@ class ModelReloads:
             self._loader.join()
             self._loader = None
         self._on_model_loaded(refuse=why)
-    def _serving_request(self) -> tuple[str, str]:
-        return self.p.model_path, self.p.model_sha256
+    def _requested(self, changed: dict) -> str:
+        return typed("model_path", changed.get("model_path", self.get_parameter("model_path").value))
 
-    def _requested(self, changed: dict) -> tuple[str, str]:
-        path = changed.get("model_path", self.get_parameter("model_path").value)
-        sha256 = changed.get("model_sha256", self.get_parameter("model_sha256").value)
-        return typed("model_path", path), typed("model_sha256", sha256 or "")
+    def _expected_sha256(self, asked: str = "") -> str:
+        """The sha256 a new file must have: the pin (model_sha256 at start, read-only), or what a
+        `~/load_model` call asks for where the node is not pinned; a request against the pin is refused."""
+        pin = self.p.model_sha256.lower()
+        if pin and asked and asked.lower() != pin:
+            raise ValueError(f"the node is pinned to sha256 {pin} (model_sha256, read-only while it runs): "
+                             f"it serves no file with sha256 {asked.lower()}")
+        return pin or asked
 
     def _start_load(self, path: str, sha256: str) -> str | None:
         """Start loading in the worker thread; None, or why not."""
@@ -63,7 +67,7 @@ class ModelReloads:
         """On the executor, after the worker: swap or refuse, then answer whoever waits."""
         if self._loaded is None:
             return
-        (path, sha256, candidate, reason), self._loaded, self._loading = self._loaded, None, None
+        (path, _, candidate, reason), self._loaded, self._loading = self._loaded, None, None
         waiters, self._load_waiters = self._load_waiters, []
         if refuse:
             candidate, reason = None, refuse
@@ -74,20 +78,18 @@ class ModelReloads:
         else:
             with self.lock:
                 self.runtime = candidate  # one reference swap: the next inference uses the new model
-            self.p.model_path, self.p.model_sha256 = path, sha256
+            self.p.model_path = path
             self.counters["reloads"] += 1
             message = f"now serving {path} ({candidate.provenance})"
             self.get_logger().info(message)
-        if self.runtime is not None and self._requested({}) != self._serving_request():
-            # atomically: set one by one, the first would ask for a load of a mismatched pair
-            self.set_parameters_atomically([Parameter("model_path", value=self.p.model_path),
-                                            Parameter("model_sha256", value=self.p.model_sha256)])
+        if self.runtime is not None and self._requested({}) != self.p.model_path:
+            self.set_parameters([Parameter("model_path", value=self.p.model_path)])
         for waiter in waiters:
             waiter.set_result((candidate is not None, message))
 
     def _on_set_parameters(self, params) -> SetParametersResult:
-        """model_path (and model_sha256, set together to change a pinned model): accepted at once when
-        typed right and no other reload is loading; the load follows (`_on_parameters_set`)."""
+        """model_path: accepted at once when typed right and no other reload is loading; the load follows
+        (`_on_parameters_set`). model_sha256 is read-only (rclpy refuses it)."""
         changed = {p.name: p.value for p in params if p.name in RUNTIME_PARAMETERS}
         if not changed:
             return SetParametersResult(successful=True)
@@ -96,8 +98,8 @@ class ModelReloads:
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         if self.runtime is None:  # not configured: configure loads whatever is set
-            self.p.model_path, self.p.model_sha256 = request
-        elif request != self._serving_request() and self._loading is not None:
+            self.p.model_path = request
+        elif request != self.p.model_path and self._loading is not None:
             return SetParametersResult(successful=False, reason=f"a reload of {self._loading} is in progress")
         return SetParametersResult(successful=True)
 
@@ -105,19 +107,20 @@ class ModelReloads:
         if self.runtime is None or not any(p.name in RUNTIME_PARAMETERS for p in params):
             return
         request = self._requested({})
-        if request != self._serving_request():
-            self._start_load(*request)
+        if request != self.p.model_path:
+            self._start_load(request, self._expected_sha256())
 
     async def _on_load_model(self, request: SetParameters.Request, response: SetParameters.Response):
-        """~/load_model: model_path (and model_sha256) as in a parameter set, answered once the model
-        serves, or with why it was refused (the parameter set answers before the load)."""
+        """~/load_model: model_path (and the model_sha256 that file must have), answered once the model
+        serves, or with why it was refused (a parameter set answers before the load)."""
         names = [p.name for p in request.parameters]
         try:
-            unknown = sorted(set(names) - set(RUNTIME_PARAMETERS))
-            if not names or unknown:
-                raise ValueError(f"load_model takes {list(RUNTIME_PARAMETERS)}, got {names}")
-            error = self._start_load(*self._requested({p.name: parameter_value_to_python(p.value)
-                                                        for p in request.parameters}))
+            unknown = sorted(set(names) - {"model_path", "model_sha256"})
+            if "model_path" not in names or unknown:
+                raise ValueError(f"load_model takes model_path and optionally model_sha256, got {names}")
+            values = {p.name: parameter_value_to_python(p.value) for p in request.parameters}
+            error = self._start_load(self._requested(values),
+                                     self._expected_sha256(typed("model_sha256", values.get("model_sha256") or "")))
         except ValueError as exc:
             error = str(exc)
         if error is None:
