@@ -22,6 +22,8 @@ ACTION_QOS = ("reliable", "best_effort")
 MAX_QOS_DEPTH = 1000
 MAX_PERIOD_S = 3600.0
 MAX_RATE_HZ = 10_000.0
+MIN_TIMEOUT_S = 0.005  # a timeout or an age limit below this is far below any control period
+MIN_DIAGNOSTICS_PERIOD_S = 0.05  # /diagnostics at most at 20 Hz
 ROBOT_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")  # one ROS namespace token
 RUNTIME_PARAMETERS = ("model_path",)  # the only one that may change while the node runs
 
@@ -101,6 +103,12 @@ class PolicyNodeParameters:
         "per-joint command upper limits inside the model's bounds (empty: the model's)"))
     max_action_rate: float = field(default=0.0, metadata=_doc(
         'slew limit of policy actions in action units per second, >= 0 (0: none)'))
+    max_nonfinite_actions: int = field(default=3, metadata=_doc(
+        "a non-finite model output publishes the safe action for that observation; after this many in a row the "
+        "robot disarms as on a timeout (until ~/enable, or observations with auto_resume), >= 1"))
+    max_observation_age_s: float = field(default=1.0, metadata=_doc(
+        "stamped inputs (a header with a non-zero stamp) older than this, by the node's clock (sim time under "
+        "use_sim_time), or as far in the future, are dropped and counted; unstamped ones are not checked"))
     out_of_bounds: str = field(default='reject', metadata=_doc(
         "observations outside the model's bounds: reject (drop and count; the watchdog sends the safe "
         'action), clip (into the bounds, OOD score 0) or allow'))
@@ -121,10 +129,12 @@ class PolicyNodeParameters:
                               ("observation_qos", OBSERVATION_QOS), ("action_qos", ACTION_QOS)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"parameter {name} must be one of {list(choices)}, got {getattr(self, name)!r}")
-        for name, high in (("observation_timeout_s", MAX_PERIOD_S), ("rate_hz", MAX_RATE_HZ),
-                           ("max_source_age_s", MAX_PERIOD_S), ("sync_slop_s", MAX_PERIOD_S),
-                           ("diagnostics_period_s", MAX_PERIOD_S)):
-            _in_range(name, getattr(self, name), 0.0, high, open_low=True)
+        for name, low, high in (("observation_timeout_s", MIN_TIMEOUT_S, MAX_PERIOD_S), ("rate_hz", 0.0, MAX_RATE_HZ),
+                                ("max_source_age_s", MIN_TIMEOUT_S, MAX_PERIOD_S), ("sync_slop_s", 0.0, MAX_PERIOD_S),
+                                ("max_observation_age_s", MIN_TIMEOUT_S, MAX_PERIOD_S),
+                                ("diagnostics_period_s", MIN_DIAGNOSTICS_PERIOD_S, MAX_PERIOD_S)):
+            _in_range(name, getattr(self, name), low, high, open_low=low == 0.0)
+        _in_range("max_nonfinite_actions", self.max_nonfinite_actions, 1, 1_000_000)
         _in_range("qos_depth", self.qos_depth, 1, MAX_QOS_DEPTH)
         _in_range("threads", self.threads, 1, os.cpu_count() or 1)
         _in_range("seed", self.seed, 0, 2**63 - 1)

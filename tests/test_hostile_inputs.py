@@ -146,17 +146,21 @@ rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from tests.ros_helpers import NodeProcess, get_parameter, load_model, params, set_parameters  # noqa: E402
+from tests.ros_helpers import NodeProcess, call_enable, get_parameter, load_model, params, set_parameters  # noqa: E402
 
 OBS = np.linspace(-1.0, 1.0, 7)
 
 
 BAD_PARAMETERS = [
     (dict(threads=100_000), "threads must be in [1"),
-    (dict(diagnostics_period_s=0.0), "diagnostics_period_s must be in (0"),
-    (dict(diagnostics_period_s=-1.0), "diagnostics_period_s must be in (0"),
+    (dict(diagnostics_period_s=0.0), "diagnostics_period_s must be in [0.05"),
+    (dict(diagnostics_period_s=-1.0), "diagnostics_period_s must be in [0.05"),
+    (dict(diagnostics_period_s=1e-9), "diagnostics_period_s must be in [0.05"),  # a /diagnostics flood
     (dict(mode="timer", rate_hz="inf"), "rate_hz must be in (0"),
-    (dict(observation_timeout_s="nan"), "observation_timeout_s must be in (0"),
+    (dict(observation_timeout_s="nan"), "observation_timeout_s must be in [0.005"),
+    (dict(observation_timeout_s=1e-9), "observation_timeout_s must be in [0.005"),  # never serves, spins its thread
+    (dict(max_observation_age_s=0.0), "max_observation_age_s must be in [0.005"),
+    (dict(max_nonfinite_actions=0), "max_nonfinite_actions must be in [1"),
     (dict(qos_depth=0), "qos_depth must be in [1"),
     (dict(rate_hz="fast"), "rate_hz must be a float"),
     (dict(out_of_bounds="ignore"), "out_of_bounds must be one of"),
@@ -173,6 +177,9 @@ BAD_PARAMETERS = [
     (dict(robots=["r1", "2r"]), "['2r'] are not namespace names"),
     (dict(robots=["r1"], action_topic="/arm/commands"), "['/arm/commands'] must be relative"),
     (dict(robots=["r1"], batch_window_s=-0.1), "batch_window_s must be in [0"),
+    (dict(robots=5), "robots must be a list[str], got 5"),
+    (dict(joint_names=5), "joint_names must be a list[str], got 5"),
+    (dict(use_sim_time="maybe"), "use_sim_time"),
 ]
 
 
@@ -263,15 +270,26 @@ def test_clipped_observations_are_served_as_the_bound_and_flagged(start, models)
     assert status["level"] == DiagnosticStatus.WARN and "outside the model's bounds" in status["message"]
 
 
-def test_a_non_finite_model_output_never_reaches_the_action_topic(start, models):
-    node, probe = start(model_path=models["nan"])
-    probe.request(OBS * 0 + 0.5)
-    probe.send(-np.ones(7))
+def test_a_non_finite_model_output_is_answered_with_the_safe_action_and_repeated_ones_disarm(start, models):
+    """A model finite on its trial and NaN on real inputs: each NaN answer is the safe action (never the
+    previous policy command left latched), counted; max_nonfinite_actions in a row disarm until ~/enable."""
+    node, probe = start(model_path=models["nan"], max_nonfinite_actions=3)
+    good, poison, zero = OBS * 0 + 0.5, -np.ones(7), np.zeros(3)
+    assert not np.array_equal(probe.request(good), zero)
+    for _ in range(2):
+        np.testing.assert_array_equal(probe.request(poison), zero)
+    assert not np.array_equal(probe.request(good), zero)  # a finite answer resets the count
+    for _ in range(3):
+        np.testing.assert_array_equal(probe.request(poison), zero)
+    sent = len(probe.actions)
+    probe.send(good)
     probe.idle(0.5)
-    assert len(probe.actions) == 1
-    probe.request(OBS * 0 + 0.5)
-    status = probe.status_where(lambda v: v["nonfinite_actions"] == "1")
+    assert all(np.array_equal(a, zero) for a in probe.actions[sent:]), "a disarmed robot acted"
+    status = probe.status_where(lambda v: v["nonfinite_actions"] == "5")
     assert status["processed"] == "2" and node.alive()
+    call_enable(probe, True)
+    assert not np.array_equal(probe.request(good), zero)
+    assert "disarmed until ~/enable" in node.log()
 
 
 def test_a_joint_state_naming_a_joint_twice_is_dropped(start, models):

@@ -226,3 +226,51 @@ def test_an_invalid_transition_and_a_parameter_of_an_unknown_type_are_refused_an
     assert node.alive()
     assert probe.request(OBS).shape == first.shape
     assert "Traceback" not in node.log()
+
+
+def test_nothing_received_while_inactive_is_acted_on_and_the_watchdog_counts_from_activation(
+        ros, node_env, node_models, tmp_path):
+    """Timer mode, 1 s timeout: an observation sent while inactive is not served at activation (timer
+    ticks find no new observation), and the watchdog, counting from activation, fires only a second later."""
+    node = NodeProcess("policy_node", params(model_path=node_models["k1"], autostart=False, qos_depth=10, mode="timer",
+                                             rate_hz=50.0, observation_timeout_s=1.0), tmp_path / "node.log",
+                       env=node_env)
+    probe = Probe()
+    try:
+        assert transition(probe, Transition.TRANSITION_CONFIGURE)
+        probe.connect(node)
+        probe.send(OBS)
+        probe.idle(1.5)  # longer than the timeout, while inactive
+        assert transition(probe, Transition.TRANSITION_ACTIVATE)
+        probe.idle(0.4)
+        assert probe.actions == [], "an observation received while inactive was acted on"
+        assert "no valid observation" not in node.log()  # the watchdog counts from activation
+        served = probe.wait_actions(1, timeout=5.0) if probe.send(OBS) is None else None
+        assert not np.array_equal(served[0], ZERO)
+    finally:
+        probe.close()
+        assert node.stop(signal.SIGTERM) == 0, node.log()
+
+
+def test_stamped_inputs_far_from_the_nodes_clock_are_dropped_and_counted(start, node_models):
+    from builtin_interfaces.msg import Time
+    from sensor_msgs.msg import JointState
+
+    joints = [f"j{i}" for i in range(7)]
+    node, probe = start(joint_state=True, model_path=node_models["k1"], observation_type="joint_state",
+                        joint_names=joints, joint_state_fields=["position"], max_observation_age_s=0.5)
+
+    def state_at(stamp) -> JointState:
+        msg = JointState(name=joints, position=[float(v) for v in OBS])
+        msg.header.stamp = stamp
+        return msg
+
+    now = probe.node.get_clock().now().to_msg()
+    assert probe.request(state_at(now)).shape == (3,)
+    for stamp in (Time(sec=1), Time(sec=now.sec + 60, nanosec=now.nanosec)):  # 1970, and a minute ahead
+        probe.send(state_at(stamp))
+    probe.idle(0.5)
+    assert len(probe.actions) == 1, "a stale stamp was served"
+    assert probe.request(state_at(Time())).shape == (3,)  # unstamped (zero): not checked
+    status = probe.status_where(lambda v: v.get("dropped_stale_stamp") == "2")
+    assert status["processed"] == "2"

@@ -36,6 +36,8 @@
     action_min: []                  # per-joint command limits inside the model's bounds; empty: the model's
     action_max: []
     max_action_rate: 0.0            # slew limit, action units per second; 0: none
+    max_nonfinite_actions: 3        # non-finite model outputs in a row before the robot disarms
+    max_observation_age_s: 1.0      # stamped inputs older than this (node clock) are dropped
     out_of_bounds: reject           # reject (drop, count, safe action after the timeout), clip or allow
     candidates: 0                   # 0: the model's K; any other value must equal it
     seed: 0

@@ -152,8 +152,9 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
     def on_activate(self, state: State) -> TransitionCallbackReturn:
         with self.lock:
             self.active = True
+            now = time.monotonic()
             for robot in self.robots:
-                robot.armed, robot.stale, robot.holding = True, False, False
+                robot.activate(now)
         self.get_logger().info("active: serving")
         return TransitionCallbackReturn.SUCCESS
 
@@ -380,6 +381,10 @@ def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
         node = PolicyNode()
     except (ModelError, ValueError) as exc:
         rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {exc}")
+        return None, 1
+    except Exception as exc:  # rclpy's own refusals (a wrong-typed use_sim_time, ...): one line too
+        rclpy.logging.get_logger("policy_node").fatal(f"cannot start: {type(exc).__name__}: "
+                                                      f"{str(exc).splitlines()[0] if str(exc) else 'no message'}")
         return None, 1
     if node.p.autostart:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:

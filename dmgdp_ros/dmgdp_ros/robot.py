@@ -36,6 +36,10 @@ SOURCE_MESSAGES = {"sensor_msgs/JointState": JointState, "nav_msgs/Odometry": Od
                    "std_msgs/Float64MultiArray": Float64MultiArray}
 LATENCY_WINDOW = 1000  # inferences kept for the p50 / p99 in diagnostics
 RATE_SMOOTHING = 0.1  # event mode: the command period is an average of observation intervals
+class StaleStamp(MalformedObservation):
+    """An input whose header stamp is too far from the node's clock."""
+
+
 NOT_ACTIVE = "not active: activate the node first"  # ~/enable's answer before activation
 
 
@@ -93,6 +97,7 @@ class Robot:
     def reset(self) -> None:
         """A new episode: no previous observation (the OOD pair), no last action, no pending observation."""
         self.latest = self.last_obs_time = None  # guarded
+        self.nonfinite_in_row = 0
         self.latest_stamp, self.latest_sequence = None, 0  # the observation's header stamp, its number
         self.new_observation = False  # guarded
         self.last_action = self.last_action_time = None  # guarded
@@ -125,7 +130,8 @@ class Robot:
             self.serve(lambda: self.assembler.assemble(time.monotonic()), msg)
 
     def drop(self, exc: Exception) -> None:
-        reason = ("dropped_out_of_bounds" if isinstance(exc, OutOfBoundsObservation)
+        reason = ("dropped_stale_stamp" if isinstance(exc, StaleStamp)
+                  else "dropped_out_of_bounds" if isinstance(exc, OutOfBoundsObservation)
                   else "dropped_nonfinite" if isinstance(exc, NonFiniteObservation)
                   else "dropped_stale_source" if isinstance(exc, StaleSource) else "dropped_malformed")
         self.counters[reason] += 1
@@ -151,6 +157,7 @@ class Robot:
         """read() -> the observation's values; checked, recorded, and acted on in event mode."""
         runtime = self.node.runtime
         try:
+            self.check_age(msg)
             values = read()
             if self.node.goal_dim:
                 if self.goal is None:  # no goal yet in this episode: nothing to act on until one comes
@@ -183,6 +190,17 @@ class Robot:
         if self.p.mode == "event" and self.serving():
             self.node.request_inference(self)
 
+    def check_age(self, msg) -> None:
+        """A stamped input older than max_observation_age_s by the node's clock (or as far ahead) is stale;
+        a zero stamp means unstamped (many drivers leave it so) and is not checked."""
+        stamp = getattr(getattr(msg, "header", None), "stamp", None)
+        if stamp is None or (stamp.sec == 0 and stamp.nanosec == 0):
+            return
+        age_s = self.node.get_clock().now().nanoseconds * 1e-9 - (stamp.sec + stamp.nanosec * 1e-9)
+        if abs(age_s) > self.p.max_observation_age_s:
+            raise StaleStamp(f"stamp {stamp.sec}.{stamp.nanosec:09d} is {age_s:+.3f} s from the node's clock "
+                             f"(max_observation_age_s {self.p.max_observation_age_s})")
+
     def serving(self) -> bool:
         return self.node.active and self.armed and not self.stale
 
@@ -194,10 +212,9 @@ class Robot:
         self.latency_us.append(inference_us)
         self.last_ood = float(ood_score)
         if not np.isfinite(action).all():
-            self.counters["nonfinite_actions"] += 1
-            self.node.get_logger().error(f"{self.name or 'model'}: the model returned a non-finite action: not "
-                                         "published", throttle_duration_sec=WARN_EVERY_S)
+            self.on_nonfinite_action()
             return
+        self.nonfinite_in_row = 0
         with self.node.lock:
             if not self.serving():
                 return  # disarmed while it inferred (a timeout, ~/enable false, a stop): not sent
@@ -208,6 +225,37 @@ class Robot:
         self.counters["processed"] += 1
         if self.info_pub is not None:
             self.publish_info(q_value, ood_score, stamp, sequence, inference_us, runtime)
+
+    def on_nonfinite_action(self) -> None:
+        """The safe action for this observation (never the previous policy command), counted; after
+        max_nonfinite_actions in a row, disarmed as on a timeout."""
+        self.counters["nonfinite_actions"] += 1
+        self.nonfinite_in_row += 1
+        self.stream.reset()
+        disarm = self.nonfinite_in_row >= self.p.max_nonfinite_actions
+        with self.node.lock:
+            if not self.serving():
+                return
+            self.publish(self.safe_action())
+            if disarm:
+                self.armed, self.holding = self.p.auto_resume, True
+                self.stale = self.p.auto_resume  # with auto_resume, the next valid observation serves again
+        who = self.name or "model"
+        self.node.get_logger().warning(f"{who}: the model returned a non-finite action ({self.counters['nonfinite_actions']}"
+                                       f" so far): published the safe action ({self.p.on_timeout})",
+                                       throttle_duration_sec=WARN_EVERY_S)
+        if disarm:
+            self.node.get_logger().warning(f"{who}: {self.nonfinite_in_row} non-finite actions in a row: disarmed"
+                                           + ("" if self.p.auto_resume else " until ~/enable"))
+
+    def activate(self, now: float) -> None:
+        """Lock held (on_activate): nothing received while inactive is acted on, and the watchdog counts
+        from now."""
+        self.armed, self.stale, self.holding = True, False, False
+        self.latest, self.new_observation, self.waiting, self.period_s = None, False, None, None
+        self.last_obs_time = now
+        self.nonfinite_in_row = 0
+        self.stream.reset()
 
     def inference_failed(self) -> None:
         self.counters["inference_errors"] += 1
@@ -334,7 +382,7 @@ class Robot:
         values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
                   **{k: str(counters[k]) for k in ("received", "processed", "dropped_malformed", "dropped_nonfinite",
                                                     "dropped_out_of_bounds", "served_out_of_bounds",
-                                                    "dropped_stale_source", "safe_actions", "nonfinite_actions",
+                                                    "dropped_stale_source", "dropped_stale_stamp", "safe_actions", "nonfinite_actions",
                                                     "inference_errors", "timeouts", "reloads", "reloads_refused",
                                                     "resets", "incompatible_qos_observation",
                                                     "incompatible_qos_action", "batches",
