@@ -65,6 +65,10 @@ META_OOD_THRESHOLD = "dmgdp.ood_threshold"  # default alarm threshold: the 1 % q
 # JSON {"low": [..], "high": [..]}: per-dimension observation bounds, the training data's min and max
 # widened by OBS_BOUNDS_MARGIN times their range on each side. Outside them the model knows nothing.
 META_OBS_BOUNDS = "dmgdp.observation_bounds"
+# JSON {"low": [..], "high": [..]}: the training data's actions' min and max (environment units). The
+# runtime refuses action bounds wider than this range (by more than ACTION_RANGE_SLACK of its span).
+META_DATA_ACTION_RANGE = "dmgdp.data_action_range"
+ACTION_RANGE_SLACK = 0.05
 # set (to why) when a model was exported without its training data (`dmgdp export --unbounded`): it has
 # no observation bounds and no calibrated OOD score, and the node says so at start
 META_UNBOUNDED = "dmgdp.unbounded"

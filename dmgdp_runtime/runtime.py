@@ -121,6 +121,15 @@ class PolicyRuntime:
                 or not (self.action_low <= self.action_high).all():
             raise ModelError(f"model {self.path}: action bounds {self.action_low.tolist()}..{self.action_high.tolist()} "
                              f"do not fit act_dim = {self.act_dim}")
+        data_range = self._json_meta(C.META_DATA_ACTION_RANGE)
+        if data_range is not None:
+            low, high = (np.asarray(data_range.get(k), np.float64) for k in ("low", "high"))
+            if low.shape != (self.act_dim,) or high.shape != (self.act_dim,):
+                raise ModelError(f"model {self.path}: the data's action range does not fit act_dim = {self.act_dim}")
+            slack = C.ACTION_RANGE_SLACK * np.maximum(high - low, 1e-6)
+            if (self.action_low < low - slack).any() or (self.action_high > high + slack).any():
+                raise ModelError(f"model {self.path}: action bounds {self.action_low.tolist()}..{self.action_high.tolist()} "
+                                 f"are wider than its training data's actions {low.tolist()}..{high.tolist()}")
         if self.obs_low is not None and (self.obs_low.shape != (self.obs_dim,) or self.obs_high.shape != (self.obs_dim,)
                                          or not (self.obs_low < self.obs_high).all()):
             raise ModelError(f"model {self.path}: observation bounds do not fit obs_dim = {self.obs_dim}")
@@ -202,6 +211,15 @@ class PolicyRuntime:
         tol = 1e-4 * np.maximum(1.0, np.abs(self.action_high - self.action_low))
         if (action < self.action_low - tol).any() or (action > self.action_high + tol).any():
             raise ModelError(f"model {self.path}: trial action {action[0].tolist()} lies outside the action bounds")
+
+    def _json_meta(self, key: str):
+        try:
+            value = json.loads(self.metadata.get(key) or "null")
+        except ValueError:
+            raise ModelError(f"model {self.path} has unreadable metadata {key}: {self.metadata[key][:80]!r}") from None
+        if value is not None and not isinstance(value, dict):
+            raise ModelError(f"model {self.path} has metadata {key} of type {type(value).__name__}, expected an object")
+        return value
 
     def reference_observation(self) -> np.ndarray:
         """A fixed observation the model knows: the middle of its bounds (of the training data's range),

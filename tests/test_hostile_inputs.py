@@ -66,14 +66,24 @@ def models(tmp_path_factory):
                                                          C.META_ACTION_HIGH: "[1, 1]"})
     paths["garbled"] = edited(base, root / "garbled.onnx", **{C.META_ACTION_LOW: "[-1, oops"})
     paths["nan"] = nan_on_negative(base, root / "nan.onnx")
+    data_range = json.dumps({"low": [-2.0, -1.0, 0.0], "high": [2.0, 1.0, 1.0]})  # the tiny data's action box
+    paths["ranged"] = edited(base, root / "ranged.onnx", **{C.META_DATA_ACTION_RANGE: data_range})
+    paths["wide"] = edited(base, root / "wide.onnx", **{C.META_DATA_ACTION_RANGE: data_range,
+                                                         C.META_ACTION_LOW: json.dumps([-1e30] * 3),
+                                                         C.META_ACTION_HIGH: json.dumps([1e30] * 3)})
     return {k: str(v) for k, v in paths.items()}
 
 
 @pytest.mark.parametrize("name, message", [("n4", "the graph's noise has shape"), ("k7", "the graph's noise"),
-                                           ("act2", "the graph's"), ("garbled", "unreadable metadata")])
+                                           ("act2", "the graph's"), ("garbled", "unreadable metadata"),
+                                           ("wide", "wider than its training data's actions")])
 def test_metadata_that_disagrees_with_the_graph_is_refused_at_load(models, name, message):
     with pytest.raises(ModelError, match=message):
         PolicyRuntime(models[name])
+
+
+def test_action_bounds_within_the_data_range_load(models):
+    assert PolicyRuntime(models["ranged"]).action_high.tolist() == [2.0, 1.0, 1.0]
 
 
 def test_sha256_is_checked_when_expected(models):

@@ -143,6 +143,10 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
             f"configured: {self.runtime.path} ({self.runtime.provenance['algo']}, obs {self.runtime.obs_dim}, "
             f"act {self.runtime.act_dim}, K = {self.runtime.candidates}) in {p.mode} mode: {fleet}"
             f"{p.observation_topic} -> {p.action_topic}")
+        if not (p.action_min and p.action_max):
+            self.get_logger().warning(
+                f"no action_min / action_max: the command limits are the model file's action bounds "
+                f"{self.limits.low.tolist()}..{self.limits.high.tolist()}; set the robot's own joint limits")
         unbounded = self.runtime.metadata.get(C.META_UNBOUNDED)
         if unbounded:
             self.get_logger().warning(f"{self.runtime.path} was {unbounded}: out_of_bounds {p.out_of_bounds!r} has no "
