@@ -127,7 +127,8 @@ def test_bench_train_step_prints_json_last(tmp_path):
                    "--steps", "5", "--profile", "--actor-update", "both")
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["algo"] == "dql" and set(result["steps_per_s"]) == {"fp32", "bf16", "fp32+edp", "bf16+edp"}
-    assert result["settings"]["bf16+edp"] == {"precision": "bf16", "actor_update": "edp", "compile": False}
+    assert result["settings"]["bf16+edp"] == {"precision": "bf16", "actor_update": "edp", "compile": False,
+                                                 "actor": "chain"}
     for profile in result["profile"].values():
         assert profile["groups_ms"]["matmul"] > 0 and profile["matmul_bound_steps_per_s"] > 0
         # obs 5, act 2, batch 32, 3 x 256 Mish: the critic's first forward layer alone is 2 * 32 * 7 * 256 FLOPs

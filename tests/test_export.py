@@ -101,7 +101,7 @@ def test_action_joint_names_come_from_the_simulator_or_the_caller(checkpoint, tm
 def test_export_is_atomic_and_refuses_what_it_cannot_export(tmp_path):
     ckpt = train_tiny(tmp_path / "vae", algo="gaussian")
     out = tmp_path / "never.onnx"
-    with pytest.raises(ExportError, match="only diffusion policies export"):
+    with pytest.raises(ExportError, match="only diffusion policies and one-step students export"):
         export_checkpoint(ckpt, out, unbounded=True)
     assert not out.exists() and not list(tmp_path.glob(".never.onnx*"))
 
