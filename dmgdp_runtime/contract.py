@@ -43,6 +43,8 @@ META_CANDIDATES = "dmgdp.candidates"
 # "chain" (the reverse chain of N steps; also when the key is absent) or "onestep" (one network pass, N = 0)
 META_FORM = "dmgdp.form"
 FORMS = ("chain", "onestep")
+MAX_CANDIDATES = 4096  # K and N the runtime serves at most: a larger claim is a broken or hostile file
+MAX_TIMESTEPS = 1000
 # how one of the K candidates is chosen: the highest min(Q'_1, Q'_2) (agent.select_candidate)
 META_SELECTION = "dmgdp.selection"
 SELECTION = "argmax_min_q"

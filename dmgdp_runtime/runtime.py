@@ -60,6 +60,9 @@ class PolicyOutput:
     ood_score: np.ndarray | float
 
 
+TRIAL_ROWS = 64  # observations of a model's trial inference at load
+
+
 class PolicyRuntime:
     def __init__(self, path: str | Path, *, obs_dim: int | None = None, act_dim: int | None = None,
                  action_low=None, action_high=None, seed: int | None = None, threads: int = 1,
@@ -136,16 +139,24 @@ class PolicyRuntime:
         if self.ood_threshold is not None and not 0.0 <= self.ood_threshold <= 1.0:
             raise ModelError(f"model {self.path}: OOD threshold {self.ood_threshold} is not in [0, 1]")
         if self.form not in C.FORMS or (self.form == "onestep") != (self.n_timesteps == 0) or self.n_timesteps < 0 \
-                or self.candidates < 1:
+                or not 1 <= self.candidates <= C.MAX_CANDIDATES or self.n_timesteps > C.MAX_TIMESTEPS:
             raise ModelError(f"model {self.path}: form {self.form!r} with N = {self.n_timesteps} and K = {self.candidates} "
-                             f"is not one this runtime serves (a chain with N >= 1 or a one-step model with N = 0, K >= 1)")
+                             f"is not one this runtime serves (a chain with 1 <= N <= {C.MAX_TIMESTEPS} or a one-step model with N = 0, "
+                             f"1 <= K <= {C.MAX_CANDIDATES})")
         self.precision = self.metadata.get(C.META_PRECISION, "fp32")
         if self.precision not in C.PRECISIONS:
             raise ModelError(f"model {self.path} has precision {self.precision!r}, this runtime serves {list(C.PRECISIONS)}")
         self.env_id = self.metadata.get(C.META_ENV_ID) or None
         steps = self.metadata.get(C.META_MAX_EPISODE_STEPS)
-        self.max_episode_steps = int(steps) if steps else None
-        ref = json.loads(self.metadata.get(C.META_REF_SCORES) or "null")
+        try:
+            self.max_episode_steps = int(steps) if steps else None
+            ref = json.loads(self.metadata.get(C.META_REF_SCORES) or "null")
+            if ref is not None and not (isinstance(ref, list) and len(ref) == 2
+                                        and all(isinstance(v, (int, float)) and np.isfinite(v) for v in ref)):
+                raise ValueError("not two finite numbers")
+        except (ValueError, TypeError) as exc:
+            raise ModelError(f"model {self.path} has unreadable metadata {C.META_MAX_EPISODE_STEPS}={steps!r} or "
+                             f"{C.META_REF_SCORES}={self.metadata.get(C.META_REF_SCORES)!r}: {exc}") from None
         self.ref_scores = tuple(ref) if ref else None
         try:
             joints = json.loads(self.metadata.get(C.META_ACTION_JOINT_NAMES) or "null")
@@ -192,25 +203,41 @@ class PolicyRuntime:
                                  f"{self.act_dim}, K = {self.candidates}, N = {self.n_timesteps})")
 
     def _trial_inference(self) -> None:
-        """One inference on a fixed observation before serving: the outputs must have the declared shapes,
-        be finite, and the action must lie within the bounds."""
-        obs = self.reference_observation()[None]
-        mid = ((self.action_low + self.action_high) / 2)[None].astype(np.float32)
-        noise = np.random.default_rng(0).standard_normal((1, self.candidates, self.n_timesteps + 1, self.act_dim),
-                                                          dtype=np.float32)
+        """Inference on TRIAL_ROWS observations before serving, the middle of the data's range and points
+        spread over it (a model can be finite on one point and not on others): the outputs must have the
+        declared shapes, be finite, and every action must lie within the bounds."""
+        obs = self.trial_observations()
+        rows = len(obs)
+        mid = np.tile((self.action_low + self.action_high) / 2, (rows, 1)).astype(np.float32)
+        noise = draw_noise(np.random.default_rng(0), rows, self.candidates, (self.n_timesteps + 1, self.act_dim))
         try:
             action, q, ood = self.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise,
                                                      C.PREV_OBSERVATION: obs, C.PREV_ACTION: mid})
         except Exception as exc:  # onnxruntime's own error types
             raise ModelError(f"model {self.path} failed its trial inference: {str(exc).splitlines()[0]}") from None
-        if action.shape != (1, self.act_dim) or np.shape(q) != (1,) or np.shape(ood) != (1,):
+        if action.shape != (rows, self.act_dim) or np.shape(q) != (rows,) or np.shape(ood) != (rows,):
             raise ModelError(f"model {self.path}: trial inference returned shapes {action.shape}, {np.shape(q)}, "
-                             f"{np.shape(ood)}")
-        if not (np.isfinite(action).all() and np.isfinite(q).all() and np.isfinite(ood).all()):
-            raise ModelError(f"model {self.path}: trial inference returned non-finite values")
+                             f"{np.shape(ood)} for {rows} observations")
+        bad = ~(np.isfinite(action).all(axis=1) & np.isfinite(q) & np.isfinite(ood))
+        if bad.any():
+            raise ModelError(f"model {self.path}: trial inference returned non-finite values on {int(bad.sum())} of "
+                             f"{rows} observations within its training data's range")
         tol = 1e-4 * np.maximum(1.0, np.abs(self.action_high - self.action_low))
         if (action < self.action_low - tol).any() or (action > self.action_high + tol).any():
-            raise ModelError(f"model {self.path}: trial action {action[0].tolist()} lies outside the action bounds")
+            raise ModelError(f"model {self.path}: a trial action lies outside the action bounds")
+
+    def trial_observations(self, rows: int = TRIAL_ROWS) -> np.ndarray:
+        """The reference observation, then rows - 1 points drawn (seeded) within the training data's range
+        (the middle of the observation bounds, which widen it by C.OBS_BOUNDS_MARGIN on each side); for a
+        model without bounds, standard normal points around zero."""
+        rng = np.random.default_rng(0)
+        centre = self.reference_observation()
+        if self.obs_low is None:
+            spread = np.ones(self.obs_dim, np.float32)
+        else:
+            spread = (self.obs_high - self.obs_low) / 2 / (1 + 2 * C.OBS_BOUNDS_MARGIN)
+        points = centre + spread * rng.uniform(-1.0, 1.0, (rows - 1, self.obs_dim)).astype(np.float32)
+        return np.concatenate([centre[None], points]).astype(np.float32)
 
     def _json_meta(self, key: str):
         try:

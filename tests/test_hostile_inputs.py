@@ -29,9 +29,9 @@ def edited(model: onnx.ModelProto, path, **meta) -> str:
     return str(path)
 
 
-def nan_on_negative(model: onnx.ModelProto, path) -> str:
-    """A copy of `model` whose action is NaN whenever an observation component is negative (a model
-    that goes wrong on some inputs): action = action + (0 * sqrt(observation)) @ 0."""
+def nan_below(model: onnx.ModelProto, path, threshold: float) -> str:
+    """A copy of `model` whose action is NaN whenever an observation component is below `threshold` (a
+    model that goes wrong on some inputs): action = action + (0 * sqrt(observation - threshold)) @ 0."""
     copy = onnx.ModelProto()
     copy.CopyFrom(model)
     graph = copy.graph
@@ -39,9 +39,11 @@ def nan_on_negative(model: onnx.ModelProto, path) -> str:
     last.output[list(last.output).index(C.ACTION)] = "action_raw"
     act_dim = int({p.key: p.value for p in copy.metadata_props}[C.META_ACT_DIM])
     graph.initializer.extend([onnx.numpy_helper.from_array(np.zeros((OBS_DIM, act_dim), np.float32), "zeros_sa"),
-                              onnx.numpy_helper.from_array(np.zeros((), np.float32), "zero")])
+                              onnx.numpy_helper.from_array(np.zeros((), np.float32), "zero"),
+                              onnx.numpy_helper.from_array(np.float32(threshold), "threshold")])
     graph.node.extend([
-        onnx.helper.make_node("Sqrt", [C.OBSERVATION], ["obs_sqrt"]),
+        onnx.helper.make_node("Sub", [C.OBSERVATION, "threshold"], ["obs_shifted"]),
+        onnx.helper.make_node("Sqrt", ["obs_shifted"], ["obs_sqrt"]),
         onnx.helper.make_node("Mul", ["obs_sqrt", "zero"], ["nan_or_zero"]),
         onnx.helper.make_node("MatMul", ["nan_or_zero", "zeros_sa"], ["poison"]),
         onnx.helper.make_node("Add", ["action_raw", "poison"], [C.ACTION]),
@@ -65,7 +67,9 @@ def models(tmp_path_factory):
     paths["act2"] = edited(base, root / "act2.onnx", **{C.META_ACT_DIM: "2", C.META_ACTION_LOW: "[-1, -1]",
                                                          C.META_ACTION_HIGH: "[1, 1]"})
     paths["garbled"] = edited(base, root / "garbled.onnx", **{C.META_ACTION_LOW: "[-1, oops"})
-    paths["nan"] = nan_on_negative(base, root / "nan.onnx")
+    # NaN far outside the trial's points (within +-1 of zero for a model without bounds): it loads
+    paths["nan"] = nan_below(base, root / "nan.onnx", -1.5)
+    paths["nan_often"] = nan_below(base, root / "nan_often.onnx", 0.0)  # NaN on half the data: refused
     data_range = json.dumps({"low": [-2.0, -1.0, 0.0], "high": [2.0, 1.0, 1.0]})  # the tiny data's action box
     paths["ranged"] = edited(base, root / "ranged.onnx", **{C.META_DATA_ACTION_RANGE: data_range})
     paths["wide"] = edited(base, root / "wide.onnx", **{C.META_DATA_ACTION_RANGE: data_range,
@@ -76,7 +80,8 @@ def models(tmp_path_factory):
 
 @pytest.mark.parametrize("name, message", [("n4", "the graph's noise has shape"), ("k7", "the graph's noise"),
                                            ("act2", "the graph's"), ("garbled", "unreadable metadata"),
-                                           ("wide", "wider than its training data's actions")])
+                                           ("wide", "wider than its training data's actions"),
+                                           ("nan_often", "non-finite values on")])
 def test_metadata_that_disagrees_with_the_graph_is_refused_at_load(models, name, message):
     with pytest.raises(ModelError, match=message):
         PolicyRuntime(models[name])
@@ -115,7 +120,7 @@ def test_extreme_observations_are_refused_clipped_or_scored_zero(models, scale):
 def test_a_non_finite_output_is_never_kept_as_the_previous_action(models):
     runtime = PolicyRuntime(models["nan"], seed=0)
     assert np.isfinite(runtime.act(np.zeros(OBS_DIM)).action).all() and runtime.stream.prev is not None
-    out = runtime.act(np.full(OBS_DIM, -1.0))
+    out = runtime.act(np.full(OBS_DIM, -2.0))
     assert np.isnan(out.action).all()
     assert runtime.stream.prev is None  # the next OOD pair starts afresh instead of reading NaN
     follow = runtime.act(np.zeros(OBS_DIM))
@@ -284,7 +289,7 @@ def test_a_non_finite_model_output_is_answered_with_the_safe_action_and_repeated
     """A model finite on its trial and NaN on real inputs: each NaN answer is the safe action (never the
     previous policy command left latched), counted; max_nonfinite_actions in a row disarm until ~/enable."""
     node, probe = start(model_path=models["nan"], max_nonfinite_actions=3)
-    good, poison, zero = OBS * 0 + 0.5, -np.ones(7), np.zeros(3)
+    good, poison, zero = OBS * 0 + 0.5, -2 * np.ones(7), np.zeros(3)
     assert not np.array_equal(probe.request(good), zero)
     for _ in range(2):
         np.testing.assert_array_equal(probe.request(poison), zero)

@@ -93,7 +93,6 @@ def test_an_incompatible_action_qos_is_reported(ros, node_env, node_models, tmp_
 
 
 def test_policy_info_matches_each_action_to_its_stamped_observation(start, node_models):
-    from builtin_interfaces.msg import Time
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
 
@@ -106,7 +105,7 @@ def test_policy_info_matches_each_action_to_its_stamped_observation(start, node_
     probe.node.create_subscription(DiagnosticArray, "/policy_node/policy_info", infos.append, 10)
     reference = PolicyRuntime(node_models["k1"], seed=5)
     for k in (1, 2):
-        stamp = Time(sec=100 + k, nanosec=7)
+        stamp = probe.node.get_clock().now().to_msg()  # near the node's clock (max_observation_age_s)
         msg = JointState(name=joints, position=(OBS * k / 2).tolist())
         msg.header.stamp = stamp
         probe.request(msg)
@@ -114,7 +113,7 @@ def test_policy_info_matches_each_action_to_its_stamped_observation(start, node_
         assert spin_until(probe.node, lambda: len(infos) == k, 5.0)
         info = infos[-1]
         values = {kv.key: kv.value for kv in info.status[0].values}
-        assert (info.header.stamp.sec, info.header.stamp.nanosec) == (100 + k, 7)
+        assert (info.header.stamp.sec, info.header.stamp.nanosec) == (stamp.sec, stamp.nanosec)
         assert values["observation_sequence"] == str(k)
         assert float(values["q_value"]) == pytest.approx(float(expected.q_value), rel=1e-5, abs=1e-6)
         assert float(values["ood_score"]) == pytest.approx(float(expected.ood_score), rel=1e-5)
@@ -231,7 +230,7 @@ def test_an_invalid_transition_and_a_parameter_of_an_unknown_type_are_refused_an
 def test_nothing_received_while_inactive_is_acted_on_and_the_watchdog_counts_from_activation(
         ros, node_env, node_models, tmp_path):
     """Timer mode, 1 s timeout: an observation sent while inactive is not served at activation (timer
-    ticks find no new observation), and the watchdog, counting from activation, fires only a second later."""
+    ticks find no new observation), and the watchdog does not fire on the time it was received."""
     node = NodeProcess("policy_node", params(model_path=node_models["k1"], autostart=False, qos_depth=10, mode="timer",
                                              rate_hz=50.0, observation_timeout_s=1.0), tmp_path / "node.log",
                        env=node_env)
@@ -244,7 +243,7 @@ def test_nothing_received_while_inactive_is_acted_on_and_the_watchdog_counts_fro
         assert transition(probe, Transition.TRANSITION_ACTIVATE)
         probe.idle(0.4)
         assert probe.actions == [], "an observation received while inactive was acted on"
-        assert "no valid observation" not in node.log()  # the watchdog counts from activation
+        assert "no valid observation" not in node.log()  # the watchdog starts afresh at activation
         served = probe.wait_actions(1, timeout=5.0) if probe.send(OBS) is None else None
         assert not np.array_equal(served[0], ZERO)
     finally:

@@ -133,9 +133,10 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
                                  f"(action_joint_names, or joint_names), the model has {self.runtime.act_dim} actions")
             # robot i's noise is seeded seed + i: it acts as a single-robot node with that seed would
             self.robots = [Robot(self, name, p.seed + i) for i, name in enumerate(p.robots or [""])]
-        except (ModelError, ValueError) as exc:
+        except Exception as exc:  # a bad model or parameter (ModelError, ValueError) or anything else a file causes
             self.runtime, self.robots = None, []
-            self.get_logger().fatal(f"cannot configure: {exc}")
+            reason = exc if isinstance(exc, (ModelError, ValueError)) else f"{type(exc).__name__}: {exc}"
+            self.get_logger().fatal(f"cannot configure: {str(reason).splitlines()[0] if str(reason) else type(exc).__name__}")
             return TransitionCallbackReturn.FAILURE
         self._create_entities()
         fleet = f"{len(self.robots)} robots ({', '.join(p.robots)}), " if p.robots else ""
@@ -156,9 +157,8 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
     def on_activate(self, state: State) -> TransitionCallbackReturn:
         with self.lock:
             self.active = True
-            now = time.monotonic()
             for robot in self.robots:
-                robot.activate(now)
+                robot.activate()
         self.get_logger().info("active: serving")
         return TransitionCallbackReturn.SUCCESS
 

@@ -248,12 +248,12 @@ class Robot:
             self.node.get_logger().warning(f"{who}: {self.nonfinite_in_row} non-finite actions in a row: disarmed"
                                            + ("" if self.p.auto_resume else " until ~/enable"))
 
-    def activate(self, now: float) -> None:
-        """Lock held (on_activate): nothing received while inactive is acted on, and the watchdog counts
-        from now."""
+    def activate(self) -> None:
+        """Lock held (on_activate): nothing received while inactive is acted on, and the watchdog starts
+        afresh, as at start: it counts from the first observation after activation."""
         self.armed, self.stale, self.holding = True, False, False
         self.latest, self.new_observation, self.waiting, self.period_s = None, False, None, None
-        self.last_obs_time = now
+        self.last_obs_time = None
         self.nonfinite_in_row = 0
         self.stream.reset()
 
