@@ -183,18 +183,25 @@ def test_an_observation_assembled_from_joint_states_and_odometry(ros, node_env, 
                           and probe.action_sub.get_publisher_count() > 0, 30.0), node.log()
         odom = Odometry()
         odom.pose.pose.position.z, odom.twist.twist.linear.x, odom.twist.twist.angular.z = 0.6, 1.5, -0.2
-        for _ in range(3):  # a stream, as odometry is: the first message may go before discovery settles
-            odom_pub.publish(odom)
-            probe.idle(0.05)
         joints = JointState(name=["a", "b"], position=[0.1, 0.2], velocity=[-0.3, 0.4])
-        joints_pub.publish(joints)
-        assert spin_until(probe.node, lambda: len(probe.actions) == 1, 10.0), node.log()
+        # Odometry as a stream, then the trigger, until the node answers: each side discovers the other on
+        # its own, and a message sent before the node's side has matched is lost (a dropped trigger
+        # draws no noise, so the answer is still the reference's first).
+        for _ in range(20):
+            for _ in range(3):
+                odom_pub.publish(odom)
+                probe.idle(0.05)
+            joints_pub.publish(joints)
+            if spin_until(probe.node, lambda: len(probe.actions) == 1, 1.0):
+                break
+        assert len(probe.actions) == 1, node.log()
         # the model's order: position[b, a], velocity[a, b], then the odometry's three fields
         expected = reference.act(np.array([0.2, 0.1, -0.3, 0.4, 0.6, 1.5, -0.2])).action
         np.testing.assert_allclose(probe.actions[0], expected, atol=1e-7)
+        stale_before = int(probe.status_where(lambda v: v["processed"] == "1")["dropped_stale_source"])
         probe.idle(0.7)  # the odometry is now older than max_source_age_s: no observation
         joints_pub.publish(joints)
-        status = probe.status_where(lambda v: v["dropped_stale_source"] == "1")
+        status = probe.status_where(lambda v: int(v["dropped_stale_source"]) == stale_before + 1)
         assert status["processed"] == "1" and len(probe.actions) == 1
     finally:
         probe.close()
