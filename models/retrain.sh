@@ -4,16 +4,21 @@
 # the run folder copied back) and training continues from the last checkpoint.
 #
 #   bash models/retrain.sh dmgdp          # or dql; about 5.5 h (dmgdp) of one AVX2 EPYC core
+#   bash models/retrain.sh dmgdp-onestep  # the one-step student (actor=onestep, K = 1), about 2.5 h
 #
 # STEPS, RUN_ROOT and MODELS override the length (>= 100000 for a shipped model), where the run
 # folder goes and where the model is written; THREADS=2 trains a lone run 1.3-1.7x faster on two
 # cores (`dmgdp bench train-step --threads N`; threads may change on a resume). Run from the
 # repository root after `make setup`.
 set -euo pipefail
-algo=${1:?usage: bash models/retrain.sh dmgdp|dql}
+name=${1:?usage: bash models/retrain.sh dmgdp|dql|dmgdp-onestep}
 steps=${STEPS:-100000}
-run=${RUN_ROOT:-runs}/hc-medium-$algo
-model=${MODELS:-models}/halfcheetah-medium-$algo.onnx
+run=${RUN_ROOT:-runs}/hc-medium-$name
+model=${MODELS:-models}/halfcheetah-medium-$name.onnx
+algo=${name%-onestep}
+extra=()
+# the one-step student's K is 1 (TrainConfig.candidates unset); beta from reports/onestep-tuning-cpu-small
+if [ "$name" != "$algo" ]; then extra=(--set actor=onestep --set distill_weight="${BETA:-1.0}"); fi
 threads=${THREADS:-1}
 export MINARI_DATASETS_PATH=${MINARI_DATASETS_PATH:-$PWD/../shared/datasets} OMP_NUM_THREADS=$threads
 dmgdp=.venv/bin/dmgdp
@@ -21,9 +26,10 @@ dmgdp=.venv/bin/dmgdp
 resume=()
 if [ -f "$run/checkpoint.pt" ]; then resume=(--resume); fi
 $dmgdp train --dataset d4rlgen/halfcheetah/medium-v0 --algo "$algo" --steps "$steps" --run-dir "$run" \
-    --seed 0 --eval-every 25000 --eval-episodes 3 --set checkpoint_every=5000 --set threads="$threads" "${resume[@]}"
+    --seed 0 --eval-every 25000 --eval-episodes 3 --set checkpoint_every=5000 --set threads="$threads" \
+    "${extra[@]}" "${resume[@]}"
 mkdir -p "$(dirname "$model")"
-$dmgdp export "$run/checkpoint.pt" --out "$model" --candidates 50 --verify  # bounds and OOD calibration in
+$dmgdp export "$run/checkpoint.pt" --out "$model" --verify  # the checkpoint's K; bounds and OOD calibration in
 $dmgdp eval "$model" --episodes 10 --seed 100 | tee "$run/eval-onnx.txt"
 $dmgdp bench ood --model "$model" --episodes 3 | tee "$run/bench-ood.txt"
 sha256sum "$run/checkpoint.pt" "$model"
