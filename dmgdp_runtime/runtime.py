@@ -297,14 +297,13 @@ class PolicyRuntime:
             return np.ones(len(batch), bool)
         return ((batch >= self.obs_low) & (batch <= self.obs_high)).all(axis=1)
 
-    def _bounded(self, batch: np.ndarray) -> np.ndarray:
-        if self.obs_low is None or self.out_of_bounds == "allow":
-            return batch
+    def _bounded(self, batch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(what the graph is fed, [B] bool: each row within the bounds), or OutOfBoundsObservation."""
         inside = self.in_bounds(batch)
-        if inside.all():
-            return batch
+        if self.obs_low is None or self.out_of_bounds == "allow" or inside.all():
+            return batch, inside
         if self.out_of_bounds == "clip":
-            return np.clip(batch, self.obs_low, self.obs_high)
+            return np.clip(batch, self.obs_low, self.obs_high), inside
         dims = np.flatnonzero(((batch < self.obs_low) | (batch > self.obs_high)).any(axis=0))
         raise OutOfBoundsObservation(f"observation outside the model's bounds in dimensions {dims.tolist()[:8]} "
                                      f"(the training data's range widened {C.OBS_BOUNDS_MARGIN:g}x on each side)")
@@ -330,7 +329,7 @@ class PolicyRuntime:
         """One action per observation. Without prev_*, the previous call's observation and action are used
         (the stream of a single robot); on the first call, the observation itself and the mid-range action."""
         raw = self._as_batch("observation", observation, self.obs_dim)
-        obs = self._bounded(raw)
+        obs, inside = self._bounded(raw)
         prev = self.stream.prev
         if prev_observation is None and prev is not None and prev[0].shape == obs.shape:
             prev_obs, prev_act = prev
@@ -339,7 +338,7 @@ class PolicyRuntime:
                                                                            self.obs_dim)
             prev_act = (self._mid_action(len(obs)) if prev_action is None
                         else self._as_batch("prev_action", prev_action, self.act_dim))
-        action, q, ood = self._run(raw, obs, prev_obs, prev_act, self._noise(self.stream.rng, len(obs)))
+        action, q, ood = self._run(inside, obs, prev_obs, prev_act, self._noise(self.stream.rng, len(obs)))
         # A non-finite output is never kept as the previous action (it would poison the next OOD pair).
         self.stream.prev = (obs, action) if np.isfinite(action).all() else None
         if np.ndim(observation) == 1:
@@ -353,12 +352,12 @@ class PolicyRuntime:
         raw = self._as_batch("observation", observations, self.obs_dim)
         if len(raw) != len(streams):
             raise ObservationError(f"{len(raw)} observations for {len(streams)} streams")
-        obs = self._bounded(raw)
+        obs, inside = self._bounded(raw)
         mid = self._mid_action(1)[0]
         prev_obs = np.stack([s.prev[0] if s.prev is not None else o for s, o in zip(streams, obs)])
         prev_act = np.stack([s.prev[1] if s.prev is not None else mid for s in streams])
         noise = np.concatenate([self._noise(s.rng, 1) for s in streams])
-        action, q, ood = self._run(raw, obs, prev_obs, prev_act, noise)
+        action, q, ood = self._run(inside, obs, prev_obs, prev_act, noise)
         for stream, o, a in zip(streams, obs, action):
             stream.prev = (o, a) if np.isfinite(a).all() else None
         return PolicyOutput(action, q, ood)
@@ -369,11 +368,13 @@ class PolicyRuntime:
     def _noise(self, rng: np.random.Generator, rows: int) -> np.ndarray:
         return draw_noise(rng, rows, self.candidates, (self.n_timesteps + 1, self.act_dim))
 
-    def _run(self, raw, obs, prev_obs, prev_act, noise):
+    def _run(self, inside, obs, prev_obs, prev_act, noise):
         action, q, ood = self.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise,
                                                  C.PREV_OBSERVATION: prev_obs, C.PREV_ACTION: prev_act})
         # A NaN OOD score, or any observation outside the bounds (even clipped), scores 0.
-        ood = np.where(np.isfinite(ood) & self.in_bounds(raw), ood, 0.0).astype(np.float32)
+        keep = np.isfinite(ood) & inside
+        if not keep.all():
+            ood = np.where(keep, ood, 0.0).astype(np.float32)
         return action, q, ood
 
 
