@@ -49,6 +49,7 @@ class ClosedLoopResult:
     episodes: list[dict]
     run: dict
     problems: list[str]
+    stopped_by: int | None = None  # the signal that stopped the run early
 
     def summary(self) -> dict:
         """Means over the completed episodes only; a failed (partial) episode is listed, not averaged in."""
@@ -66,7 +67,7 @@ class ClosedLoopResult:
                                                 "mode", "env_id")},
                 **({"success_rate": float(np.mean([e["success"] for e in completed]))}
                    if completed and "success" in completed[0] else {}),
-                "ok": not self.problems, "problems": self.problems}
+                "ok": not self.problems, "problems": self.problems, "stopped_by": self.stopped_by}
 
 
 def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int = 3, mode: str = "lockstep",
@@ -153,9 +154,11 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
          + (f" x {robots} robots" if robots > 1 else "") + f", {mode}, seed {seed}, "
          f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in {log_dir}")
     problems: list[str] = []
-    # SIGTERM (a supervisor stopping us) ends the run like Ctrl-C: the finally below stops all nodes.
-    # Killed outright, we cannot: the children then get SIGTERM from the kernel (start_child).
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    # SIGTERM (a supervisor stopping us) ends the run like Ctrl-C: the finally below stops all nodes, and
+    # a second signal meanwhile changes nothing. Killed outright, we cannot: the children then get
+    # SIGTERM from the kernel (start_child).
+    stop = _FirstSignal()
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     with ExitStack() as logs:
         node_log = logs.enter_context(open(log_dir / "policy_node.log", "w"))
         node = start_child(node_cmd, env=env, stdout=node_log, stderr=subprocess.STDOUT)
@@ -168,18 +171,21 @@ def run_closed_loop(model: str | Path, env_id: str | None = None, episodes: int 
                                             stderr=subprocess.STDOUT))
             problems += _supervise(node, children, summary_paths, processes, echo)
         except KeyboardInterrupt:
-            problems.append("interrupted")
+            problems.append(f"stopped by {signal.Signals(stop.signum or signal.SIGINT).name}")
         finally:
             for bridge in children:
                 stop_process(bridge)
             stop_process(node)
-            signal.signal(signal.SIGTERM, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
     records = {name: [] for name in names}  # each robot's summary records, from whichever bridge stepped it
     for path, robot_names in zip(summary_paths, processes):
         for line in path.read_text().splitlines() if path.exists() else []:
             record = json.loads(line)
             records[_robot_of(record, robot_names)].append(record)
     results = [_result(records[name], name) for name in names]
+    for result in results:
+        result.stopped_by = stop.signum
     if recorder is not None:
         problems += _close_bag(recorder, results[0].run.get("steps", 0), echo)
     if robots == 1:
@@ -211,7 +217,7 @@ class FleetResult:
         problems = self.problems + [p for result in self.robots for p in result.problems]
         returns = [r for s in per_robot for r in s["returns"]]
         return {"robots": per_robot, "return_mean": float(np.mean(returns)) if returns else None,
-                "ok": not problems, "problems": problems}
+                "ok": not problems, "problems": problems, "stopped_by": self.robots[0].stopped_by}
 
 
 def _node_sends_to_recorder(diagnostics) -> bool:
@@ -242,8 +248,17 @@ def _close_bag(recorder: BagRecorder, steps: int, echo) -> list[str]:
     return [f"the bag holds {recorder.counts[TRANSITION_TOPIC]} of the {steps} transitions the bridge published"]
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
+class _FirstSignal:
+    """A SIGINT / SIGTERM handler: the first ends the run (a KeyboardInterrupt where the run is), later
+    ones are only noted, so that stopping the children is never cut short."""
+
+    def __init__(self):
+        self.signum: int | None = None
+
+    def __call__(self, signum, frame):
+        if self.signum is None:
+            self.signum = signum
+            raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _robot_of(record: dict, robot_names: list[str]) -> str:
@@ -308,8 +323,9 @@ def print_summary(s: dict, echo=print) -> None:
         score = s["normalized_score_mean"]
         echo(f"return {s['return_mean']:.1f} +- {s['return_std']:.1f} over {len(s['returns'])} episode(s)"
              + (f", normalised score {score:.1f} +- {s['normalized_score_std']:.1f}" if score is not None else ""))
-        echo(f"round trip p50 {s['rtt_p50_us']:.0f} us, p99 {s['rtt_p99_us']:.0f} us; "
-             f"{s['steps_per_s']:.0f} env steps/s; rejected {s['rejected']}, missed {s['missed']}")
+        if s.get("rtt_p50_us") is not None:  # the bridge's run record: absent where the run was stopped
+            echo(f"round trip p50 {s['rtt_p50_us']:.0f} us, p99 {s['rtt_p99_us']:.0f} us; "
+                 f"{s['steps_per_s']:.0f} env steps/s; rejected {s['rejected']}, missed {s['missed']}")
     for problem in s["problems"]:
         echo(f"problem: {problem}")
 

@@ -42,6 +42,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
     summary = result.summary()
     print_summary(summary)
     print(json.dumps(summary))
+    if summary["stopped_by"]:  # the shell's convention: 128 + the signal (SIGINT 130, SIGTERM 143)
+        return 128 + summary["stopped_by"]
     return 0 if summary["ok"] else 1
 
 

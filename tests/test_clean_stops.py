@@ -4,6 +4,7 @@ while observations stream at 200 Hz, and `dmgdp closed-loop` never leaves its no
 from __future__ import annotations
 
 import os
+import json
 import signal
 import subprocess
 import sys
@@ -72,9 +73,12 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
 def test_closed_loop_stopped_or_killed_leaves_no_node_behind(hopper_model, datasets_root, tmp_path, sig):
-    env = ros_environment({"MINARI_DATASETS_PATH": str(datasets_root), "DMGDP_ROS_DOMAIN_ID": dds_domain(2 + (sig == signal.SIGKILL))})
+    """Stopped, it stops its children, says what finished and exits 128 + the signal, with no traceback
+    anywhere; killed outright, its children still go (start_child)."""
+    offset = {signal.SIGTERM: 2, signal.SIGKILL: 3, signal.SIGINT: 4}[sig]
+    env = ros_environment({"MINARI_DATASETS_PATH": str(datasets_root), "DMGDP_ROS_DOMAIN_ID": dds_domain(offset)})
     proc = subprocess.Popen([sys.executable, "-m", "dmgdp_tools.cli", "closed-loop", "--model", str(hopper_model),
                              "--episodes", "1000", "--mode", "lockstep", "--log-dir", str(tmp_path)],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -92,6 +96,13 @@ def test_closed_loop_stopped_or_killed_leaves_no_node_behind(hopper_model, datas
     while any(_alive(c) for c in children) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(_alive(c) for c in children), f"orphaned nodes after {sig!r}: {children}"
+    if sig != signal.SIGKILL:
+        out = proc.stdout.read()
+        assert proc.returncode == 128 + sig, out
+        assert f"problem: stopped by {signal.Signals(sig).name}" in out and "Traceback" not in out, out
+        assert json.loads(out.strip().splitlines()[-1])["stopped_by"] == sig
+        for log in ("policy_node.log", "sim_bridge.log"):
+            assert "Traceback" not in (tmp_path / log).read_text(), log
 
 
 def test_a_teardown_that_hangs_still_ends_the_process_with_its_code():

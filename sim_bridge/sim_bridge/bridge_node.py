@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 import time
 
@@ -30,6 +31,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
@@ -195,7 +197,19 @@ def main(args=None) -> int:
 
 
 def _run(args) -> int:
-    rclpy.init(args=args)
+    # A stop signal ends the run where it is (a KeyboardInterrupt on this thread); rclpy's own handler
+    # would shut the context down under a callback instead (an RCLError traceback in the log). A second
+    # signal during teardown is ignored.
+    stopped = []
+
+    def on_signal(signum, frame):
+        if not stopped:
+            stopped.append(signum)
+            raise KeyboardInterrupt(f"signal {signum}")
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node, code = None, 2  # 2: stopped (a signal, or anything raised) before the run ended
     try:
         try:
@@ -206,7 +220,7 @@ def _run(args) -> int:
         else:
             code = 0 if node.run() else 1
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        rclpy.logging.get_logger("sim_bridge").info("stopped by a signal")
     finally:
         with exit_guard(code):  # the process ends even if DDS teardown hangs
             if node is not None:
