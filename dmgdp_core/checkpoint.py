@@ -12,6 +12,7 @@ import io
 import json
 import os
 import pickle
+import zipfile
 import random
 import tempfile
 from pathlib import Path
@@ -96,8 +97,12 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} is not a regular file (a directory, a FIFO, a device)")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive: anything else is foreign or truncated
+        raise CheckpointError(f"checkpoint {path} is not a torch checkpoint (not a zip archive): truncated or foreign")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:

@@ -68,8 +68,12 @@ class PolicyRuntime:
                  action_low=None, action_high=None, seed: int | None = None, threads: int = 1,
                  expect_sha256: str | None = None, out_of_bounds: str = "reject"):
         self.path = Path(path)
-        if not self.path.is_file():
+        if not self.path.exists():
             raise ModelError(f"model {self.path} does not exist")
+        if self.path.is_dir():
+            raise ModelError(f"model {self.path} is a directory, not a model file")
+        if not self.path.is_file():
+            raise ModelError(f"model {self.path} is not a regular file (a FIFO, a device, a socket): refused unread")
         if out_of_bounds not in OUT_OF_BOUNDS:
             raise ValueError(f"out_of_bounds must be one of {list(OUT_OF_BOUNDS)}, got {out_of_bounds!r}")
         self.out_of_bounds = out_of_bounds

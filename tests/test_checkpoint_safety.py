@@ -40,7 +40,7 @@ def test_a_checkpoint_reads_back_with_weights_only(small_run):
     assert isinstance(payload["rng"]["numpy"]["key"], torch.Tensor)
 
 
-def test_crafted_pickle_is_refused_by_every_reader_and_nothing_runs(small_run, datasets_root, tmp_path):
+def test_crafted_pickle_is_refused_by_every_reader_and_nothing_runs(small_run, datasets_root, minari_env, tmp_path):
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.pt"
     _crafted(evil, marker)
@@ -90,7 +90,8 @@ def test_format_1_is_refused_with_the_upgrade_command_which_converts_it(small_ru
         assert torch.equal(p, q), name
 
 
-def test_bench_inference_refuses_a_checkpoint_the_model_was_not_exported_from(small_run, tmp_path, datasets_root):
+def test_bench_inference_refuses_a_checkpoint_the_model_was_not_exported_from(small_run, tmp_path, datasets_root,
+                                                                               minari_env):
     model = tmp_path / "m.onnx"
     export_checkpoint(small_run / "checkpoint.pt", model)
     other = tmp_path / "other.pt"
@@ -101,3 +102,16 @@ def test_bench_inference_refuses_a_checkpoint_the_model_was_not_exported_from(sm
     proc = run_cli("bench", "inference", "--model", str(model), "--checkpoint", str(other), "--iters", "5",
                    env_root=datasets_root, check=False)
     assert proc.returncode == 2 and "was not exported from" in proc.stderr
+
+
+def test_what_is_not_a_checkpoint_is_named_for_what_it_is(tmp_path):
+    """Random bytes are no pickle, a directory no file: neither is sent to `dmgdp upgrade-checkpoint`."""
+    noise = tmp_path / "noise.pt"
+    noise.write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(CheckpointError, match="not a torch checkpoint") as refused:
+        load_checkpoint(noise)
+    assert "upgrade-checkpoint" not in str(refused.value)
+    with pytest.raises(CheckpointError, match="not a regular file"):
+        load_checkpoint(tmp_path)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")

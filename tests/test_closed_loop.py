@@ -35,7 +35,7 @@ def cheetah_model(tmp_path_factory):
     cfg = TrainConfig(dataset="synthetic/cheetah", steps=20, hidden_dim=32, disc_hidden=(32, 32), batch_size=64,
                       eval_every=0, checkpoint_every=20)
     Trainer(cfg, root / "run", data=(t, info), progress=False).run()
-    export_checkpoint(root / "run" / "checkpoint.pt", root / "cheetah.onnx")
+    export_checkpoint(root / "run" / "checkpoint.pt", root / "cheetah.onnx", unbounded=True)  # synthetic data
     return root / "cheetah.onnx"
 
 

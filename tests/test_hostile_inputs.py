@@ -4,6 +4,7 @@ observations never reach an actuator at full scale, and every node parameter is 
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import onnx
@@ -315,3 +316,12 @@ def test_a_joint_state_naming_a_joint_twice_is_dropped(start, models):
     probe.idle(0.5)
     assert not probe.actions
     assert probe.status_where(lambda v: v["dropped_malformed"] == "1")["processed"] == "0"
+
+
+def test_a_model_path_that_is_no_file_is_named_for_what_it_is(tmp_path):
+    fifo = tmp_path / "fifo.onnx"
+    os.mkfifo(fifo)
+    for path, message in ((tmp_path, "is a directory"), (fifo, "not a regular file"), ("/dev/zero", "not a regular file"),
+                          (tmp_path / "missing.onnx", "does not exist")):
+        with pytest.raises(ModelError, match=message):
+            PolicyRuntime(path)

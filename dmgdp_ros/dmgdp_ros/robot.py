@@ -373,12 +373,15 @@ class Robot:
             level, message = DiagnosticStatus.WARN, f"out of distribution: OOD score {self.last_ood:.3g} < {threshold:.3g}"
         if self.outside_bounds:
             level, message = DiagnosticStatus.WARN, f"observation outside the model's bounds ({p.out_of_bounds})"
+        counters = self.counters + node.counters
+        qos = [which for which in ("observation", "action") if counters[f"incompatible_qos_{which}"]]
+        if qos:  # a peer that will never match: its data never arrives, or our actions never reach it
+            level, message = DiagnosticStatus.WARN, f"incompatible QoS on the {' and '.join(qos)} topic: a peer cannot match"
         if node.active and not self.armed:
             level, message = DiagnosticStatus.WARN, "disarmed: repeating the safe action until ~/enable"
         if self.stale:
             level, message = DiagnosticStatus.WARN, f"no observation for more than {p.observation_timeout_s} s"
         latency = np.percentile(self.latency_us, [50, 99]) if self.latency_us else (float("nan"),) * 2
-        counters = self.counters + node.counters
         values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
                   **{k: str(counters[k]) for k in ("received", "processed", "dropped_malformed", "dropped_nonfinite",
                                                     "dropped_out_of_bounds", "served_out_of_bounds",
