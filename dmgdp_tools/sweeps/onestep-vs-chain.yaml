@@ -1,5 +1,6 @@
 # The one-step student against the chain it distils, fresh seeds 1-3 (beta chosen on seed 0 in
-# onestep-tuning-cpu-small), 30k steps, 10 final episodes, each served as it ships: the chain at K = 50,
+# onestep-tuning-cpu-small: 1 for dmgdp, 3 for dql; their best of three each), 30k steps, 10 final episodes,
+# each served as it ships: the chain at K = 50,
 # the students at K = 1 (TrainConfig.candidates unset). Re-evaluate a finished trial at another K with
 # `dmgdp eval RUN/checkpoint.pt --candidates K --episodes 10 --seed 100` (one rule: argmax over min-Q).
 #   dmgdp sweep onestep-vs-chain --sequential     (one worker per free core; trials are claimed)
@@ -10,7 +11,7 @@ steps: 30000
 variants:
   dmgdp-onestep: {algo: dmgdp, actor: onestep, distill_weight: 1.0}
   dmgdp: {algo: dmgdp}
-  dql-onestep: {algo: dql, actor: onestep, distill_weight: 1.0}
+  dql-onestep: {algo: dql, actor: onestep, distill_weight: 3.0}
   dmgdp-onestep-nod: {algo: dmgdp, actor: onestep, distill_weight: 1.0, student_disc: false}
 set: {eval_every: 15000, eval_episodes: 10, checkpoint_every: 2000, log_every: 500}
 cpus_per_trial: 1
