@@ -280,3 +280,17 @@ def test_stamped_inputs_far_from_the_nodes_clock_are_dropped_and_counted(start, 
     assert probe.request(state_at(Time())).shape == (3,)  # unstamped (zero): not checked
     status = probe.status_where(lambda v: v.get("dropped_stale_stamp") == "2")
     assert status["processed"] == "2"
+
+
+def test_the_shutdown_transition_ends_the_process(ros, node_env, node_models, tmp_path):
+    node = NodeProcess("policy_node", params(model_path=node_models["k1"], autostart=False, qos_depth=10),
+                       tmp_path / "node.log", env=node_env)
+    probe = Probe()
+    try:
+        assert transition(probe, Transition.TRANSITION_CONFIGURE)
+        assert transition(probe, Transition.TRANSITION_INACTIVE_SHUTDOWN)
+        assert node.proc.wait(30) == 0, node.log()
+        assert "Traceback" not in node.log()
+    finally:
+        probe.close()
+        node.stop(timeout=5.0)

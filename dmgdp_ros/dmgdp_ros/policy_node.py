@@ -87,6 +87,7 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
         # The watchdog is a thread of its own on steady time (time.monotonic), not an executor callback:
         # neither a stopped /clock nor a stuck inference can silence it, and the executor stays the
         # single-threaded one (the multi-threaded executor is slower: docs/sweeps-and-benchmarks.md)
+        self.shut_down = threading.Event()  # the shutdown transition ran: the process ends
         self._watchdog_stop = threading.Event()
         self._watchdog: threading.Thread | None = None
         self._loading: str | None = None  # the path the worker thread loads, if one does
@@ -173,6 +174,7 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        self.shut_down.set()  # the finalized state is the end: the serving loop returns after this callback
         self.stop_serving("shutting down")
         self.destroy_entities()
         self._wait_for_load("the node shut down while the model loaded")
@@ -397,7 +399,7 @@ def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     code = 0
-    while not stop.is_set():
+    while not (stop.is_set() or node.shut_down.is_set()):
         try:
             executor.spin_once(timeout_sec=SPIN_PERIOD_S)
         except Exception as exc:  # a timer's or a subscription's failure: the safe action, then the end
@@ -406,7 +408,7 @@ def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
                                     f"{str(exc).splitlines()[0] if str(exc) else 'no message'}")
             code = 1
             break
-    if code == 0:
+    if code == 0 and not node.shut_down.is_set():
         node.stop_serving("stopped by a signal")
     node.destroy_entities()  # the watchdog thread ends before the node and the context go
     executor.shutdown(timeout_sec=SHUTDOWN_GRACE_S / 2)
