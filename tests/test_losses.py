@@ -111,9 +111,15 @@ def test_actor_loss_combines_the_eq17_terms():
     assert loss.item() == pytest.approx(-4.5 - 2.0 + 2.0 * 1.25)
 
 
-def test_discriminator_output_stays_in_the_open_unit_interval():
+def test_the_discriminator_is_a_probability_and_its_score_stays_finite_where_it_saturates():
+    """D is in (0, 1) on ordinary inputs; on huge ones float32's sigmoid reaches 0 or 1 exactly, and
+    S_D = -log(c - D) with c > 1 is still finite there (why c must exceed 1)."""
+    torch.manual_seed(0)
     disc = StackedDiscriminator(3, 2)
+    d = disc(torch.randn(64, 3), torch.randn(64, 2), torch.randn(64, 3), torch.randn(64, 2))
+    assert d.shape == (64,) and (d > 0).all() and (d < 1).all()
     big = 1e3 * torch.randn(64, 3)
-    d = disc(big, torch.randn(64, 2), big, torch.randn(64, 2))
-    assert d.shape == (64,) and (d >= 0).all() and (d <= 1).all()
-    assert torch.isfinite(losses.policy_score(d, 1.01)).all()
+    saturated = disc(big, torch.randn(64, 2), big, torch.randn(64, 2))
+    assert ((saturated == 0) | (saturated == 1)).any() and (saturated >= 0).all() and (saturated <= 1).all()
+    assert torch.isfinite(losses.policy_score(saturated, 1.01)).all()
+    assert not torch.isfinite(losses.policy_score(torch.ones(1), 1.0)).all()  # c = 1 would not be

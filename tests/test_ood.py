@@ -19,7 +19,10 @@ def test_auroc_by_hand():
 def test_bench_ood_prints_the_detector_figures_json_last(hopper_model, datasets_root):
     proc = run_cli("bench", "ood", "--model", str(hopper_model), "--episodes", "2", env_root=datasets_root)
     r = json.loads(proc.stdout.strip().splitlines()[-1])
-    for key in ("auroc_noise", "auroc_random_policy", "auroc_shuffled", "false_alarm_rate"):
-        assert 0.0 <= r[key] <= 1.0, (key, r)
     assert r["in_distribution_steps"] > 0 and set(r["detected"]) == {"noise", "random_policy", "shuffled"}
+    # The calibrated score's distance terms catch 2-sigma observation noise and shuffled pairs even on a
+    # barely trained model: a constant or inverted score would sit at 0.5 or below (measured: 1.00, 0.97).
+    # Random-action states are this model's own data (it was trained on random actions): no claim there.
+    assert r["auroc_noise"] >= 0.9 and r["auroc_shuffled"] >= 0.8, r
+    assert r["detected"]["noise"] > r["false_alarm_rate"] and r["detected"]["shuffled"] > r["false_alarm_rate"], r
     assert "AUROC against noise" in proc.stdout

@@ -38,10 +38,14 @@ def _json_last(proc) -> dict:
 
 def test_serving_commands_run_without_torch(no_torch, hopper_model, tmp_path):
     model = str(hopper_model)
-    assert _json_last(no_torch("eval", model, "--episodes", "2"))["return_mean"] is not None
-    assert _json_last(no_torch("closed-loop", "--model", model, "--episodes", "2"))["ok"]
+    evaluated = _json_last(no_torch("eval", model, "--episodes", "2"))
+    closed = _json_last(no_torch("closed-loop", "--model", model, "--episodes", "2"))
+    # the node over DDS serves what the runtime computes in process: the same returns, episode by episode
+    assert closed["ok"] and len(closed["returns"]) == 2
+    assert closed["returns"] == pytest.approx(evaluated["returns"], rel=1e-6)
     assert _json_last(no_torch("bench", "inference", "--model", model, "--iters", "50"))["onnx_p50_us"] > 0
-    assert _json_last(no_torch("bench", "ros", "--model", model, "--requests", "50", "--timer-cycles", "100"))
+    ros = _json_last(no_torch("bench", "ros", "--model", model, "--requests", "50", "--timer-cycles", "100"))
+    assert ros["rtt_p50_us"] > 0 and ros["echo_p50_us"] > 0, ros
     bench = _json_last(no_torch("bench", "closed-loop", "--model", model, "--episodes", "1", "--realtime-episodes", "1"))
     assert bench["lockstep_returns_equal"]
     ood = _json_last(no_torch("bench", "ood", "--model", model, "--episodes", "1"))
