@@ -75,3 +75,14 @@ def test_only_fp32_models_with_their_data_quantize(int8_model, hopper_model, min
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty"))
     with pytest.raises(ExportError, match="test/hopper/random-v0.*not found"):
         quantize_model(hopper_model, tmp_path / "nodata.onnx", check=False)
+
+
+def test_the_gate_passes_at_the_measured_gap_and_refuses_below_it(int8_model, hopper_model, minari_env, tmp_path):
+    """The closed-loop gate at real tolerances: the int8 model's own score gap passes, half of it does not."""
+    gap = abs(int8_model[1]["score"] - int8_model[1]["fp32_score"])
+    report = quantize_model(hopper_model, tmp_path / "at-gap.onnx", episodes=2, tolerance=gap + 1e-6)
+    assert report["passed"] and abs(report["score"] - report["fp32_score"]) == pytest.approx(gap)
+    if gap > 1e-3:
+        with pytest.raises(ExportError, match="failed the closed-loop check"):
+            quantize_model(hopper_model, tmp_path / "below.onnx", episodes=2, tolerance=gap / 2)
+        assert not (tmp_path / "below.onnx").exists()
