@@ -10,6 +10,14 @@ scores them. Against three out-of-distribution cases:
                  (temporally inconsistent pairs).
 AUROC of each (in-distribution scores higher), and the false-alarm rate of the model's own threshold
 (`dmgdp.ood_threshold`) on the in-distribution steps.
+
+Then the faults a robot meets (`FAULTS`), each injected FAULT_START_S into a closed-loop episode of its
+own (same seed as the first clean one): sensor faults change what the policy observes, actuator faults
+what the simulator applies. For each: the AUROC of the steps after the fault against the clean steps,
+the time from the fault to the first step under the threshold (`first_alarm_s_<fault>`, None: never),
+and the share of its steps flagged; beside them, alarms per minute of clean running. The same numbers
+for a windowed statistic over the score, a CUSUM of -log(score) with its drift and threshold set on the
+clean episodes (`cusum_*`): where the per-step score misses a persistent fault, the sum may not.
 """
 
 from __future__ import annotations
@@ -48,7 +56,7 @@ def _pair_scores(runtime, observations, prev_observations, prev_actions) -> np.n
 
 
 def bench_ood(model: str, episodes: int = 3, seed: int = 0, env_id: str | None = None,
-              max_episode_steps: int | None = None) -> dict:
+              max_episode_steps: int | None = None, with_faults: bool = True) -> dict:
     import gymnasium as gym  # the [sim] extra
 
     from dmgdp_core.data import load_dataset  # the [sim] extra (minari): the training data's spread
@@ -64,6 +72,7 @@ def bench_ood(model: str, episodes: int = 3, seed: int = 0, env_id: str | None =
     try:
         rolls = [_roll_out(env, runtime, True, seed + k, rng) for k in range(episodes)]
         random_rolls = [_roll_out(env, runtime, False, 10_000 + seed + k, rng) for k in range(episodes)]
+        faults = fault_figures(runtime, env, [s for _, _, s in rolls], seed, data_std, rng) if with_faults else {}
     finally:
         env.close()
 
@@ -90,7 +99,106 @@ def bench_ood(model: str, episodes: int = 3, seed: int = 0, env_id: str | None =
     if threshold is not None:
         result["detected"] = {name: float(np.mean(s < threshold))
                               for name, s in (("noise", noisy), ("random_policy", random_scores), ("shuffled", shuffled))}
+    result.update(faults)
     return result
+
+
+FAULT_START_S = 2.0  # into the episode: the policy has settled into its gait
+FAULT_EPISODE_S = 10.0  # each faulted episode's length after the start (or until it ends)
+# name: (what it changes, how). Dimensions: a position (0) and a velocity (the first one past the middle).
+FAULTS = {
+    "noise_0.1": ("obs", lambda o, t, k, std, ctx: o + 0.1 * std * ctx["rng"].standard_normal(o.shape, dtype=np.float32)),
+    "noise_0.25": ("obs", lambda o, t, k, std, ctx: o + 0.25 * std * ctx["rng"].standard_normal(o.shape, dtype=np.float32)),
+    "bias_1sd_position": ("obs", lambda o, t, k, std, ctx: _shift(o, 0, 1.0 * std[0])),
+    "bias_2sd_position": ("obs", lambda o, t, k, std, ctx: _shift(o, 0, 2.0 * std[0])),
+    "bias_1sd_velocity": ("obs", lambda o, t, k, std, ctx: _shift(o, ctx["vel"], 1.0 * std[ctx["vel"]])),
+    "bias_2sd_velocity": ("obs", lambda o, t, k, std, ctx: _shift(o, ctx["vel"], 2.0 * std[ctx["vel"]])),
+    "drift": ("obs", lambda o, t, k, std, ctx: _shift(o, ctx["vel"], 0.5 * std[ctx["vel"]] * t)),  # 0.5 sd per second
+    "frozen": ("obs", lambda o, t, k, std, ctx: ctx.setdefault("frozen", o.copy())),
+    "dropped_frames": ("obs", lambda o, t, k, std, ctx: ctx["last"] if k % 3 else o),  # 2 of every 3 frames repeat
+    "actuator_half": ("act", lambda a, t, k, std, ctx: _scale(a, 0, 0.5)),
+    "actuator_stuck": ("act", lambda a, t, k, std, ctx: ctx.setdefault("stuck", a.copy())),
+}
+
+
+def _shift(o: np.ndarray, dim: int, by: float) -> np.ndarray:
+    o = o.copy()
+    o[dim] += by
+    return o
+
+
+def _scale(a: np.ndarray, dim: int, by: float) -> np.ndarray:
+    a = np.array(a, copy=True)
+    a[dim] *= by
+    return a
+
+
+def _faulted_roll_out(env, runtime, fault: str, seed: int, std: np.ndarray, dt: float, rng) -> tuple[np.ndarray, int]:
+    """One closed-loop episode with `fault` from FAULT_START_S on: the served OOD score of each step, and
+    the index of the fault's first step."""
+    where, change = FAULTS[fault]
+    obs, _ = env.reset(seed=seed)
+    runtime.reset()
+    start, end = int(FAULT_START_S / dt), int((FAULT_START_S + FAULT_EPISODE_S) / dt)
+    ctx = {"rng": rng, "vel": len(obs) // 2 + 1, "last": obs.astype(np.float32)}
+    scores, done, k = [], False, 0
+    while not done and k < end:
+        seen = obs.astype(np.float32)
+        if where == "obs" and k >= start:
+            seen = np.asarray(change(seen, (k - start) * dt, k - start, std, ctx), np.float32)
+        ctx["last"] = seen
+        out = runtime.act(seen)
+        action = out.action
+        if where == "act" and k >= start:
+            action = change(action, (k - start) * dt, k - start, std, ctx)
+        scores.append(out.ood_score)
+        obs, _, terminated, truncated, _ = env.step(action)
+        done = terminated or truncated
+        k += 1
+    return np.asarray(scores), start
+
+
+def _cusum(scores: np.ndarray, drift: float) -> np.ndarray:
+    """S_t = max(0, S_{t-1} + (-log(score_t) - drift)): large while the score stays low for long."""
+    x = -np.log(np.maximum(scores, 1e-12)) - drift
+    out, total = np.empty_like(x), 0.0
+    for i, v in enumerate(x):
+        total = max(0.0, total + v)
+        out[i] = total
+    return out
+
+
+def fault_figures(runtime, env, episodes_scores: list[np.ndarray], seed: int, std: np.ndarray, rng) -> dict:
+    """Per fault: AUROC against the clean steps, first alarm after the fault (s), share flagged; for the
+    per-step threshold and for the CUSUM (drift: the clean -log score's 90 % point; threshold: above every
+    clean value). Clean alarms per minute for both."""
+    dt = float(env.unwrapped.dt)
+    clean = np.concatenate([s[1:] for s in episodes_scores])
+    threshold = runtime.ood_threshold
+    # the CUSUM is set on every other clean episode and its false alarms counted on the others (on the
+    # same one where there is only one: then its false-alarm figure is no measurement)
+    calibration, held_out = episodes_scores[0::2], episodes_scores[1::2] or episodes_scores
+    drift = float(np.quantile(-np.log(np.maximum(np.concatenate([s[1:] for s in calibration]), 1e-12)), 0.9))
+    h = max(float(_cusum(s[1:], drift).max()) for s in calibration) * 1.1 + 1e-6
+    held_cusum = np.concatenate([_cusum(s[1:], drift) for s in held_out])
+    minutes = len(clean) * dt / 60.0
+    out = {"fault_start_s": FAULT_START_S, "cusum_drift": drift, "cusum_threshold": h, "clean_minutes": minutes,
+           "cusum_false_alarms_per_min": float(np.sum(held_cusum > h)) / (len(held_cusum) * dt / 60.0),
+           "cusum_held_out_episodes": len(episodes_scores[1::2])}
+    if threshold is not None:
+        out["false_alarms_per_min"] = float(np.sum(clean < threshold)) / minutes
+    for fault in FAULTS:
+        scores, start = _faulted_roll_out(env, runtime, fault, seed, std, dt, rng)
+        after = scores[start:]
+        out[f"auroc_{fault}"] = auroc(clean, after) if len(after) else None
+        if threshold is not None:
+            alarms = np.flatnonzero(after < threshold)
+            out[f"first_alarm_s_{fault}"] = float(alarms[0] * dt) if len(alarms) else None
+            out[f"flagged_{fault}"] = float(np.mean(after < threshold)) if len(after) else None
+        sums = _cusum(scores[1:], drift)[max(start - 1, 0):]
+        hits = np.flatnonzero(sums > h)
+        out[f"cusum_first_alarm_s_{fault}"] = float(hits[0] * dt) if len(hits) else None
+    return out
 
 
 def print_bench_ood(r: dict, echo=print) -> None:
@@ -104,4 +212,16 @@ def print_bench_ood(r: dict, echo=print) -> None:
         echo(f"threshold {r['ood_threshold']:.4g}: false alarms {100 * r['false_alarm_rate']:.1f} % of in-distribution "
              f"steps; flags {100 * d['noise']:.0f} % (noise), {100 * d['random_policy']:.0f} % (random-action states), "
              f"{100 * d['shuffled']:.0f} % (shuffled)")
+    if "fault_start_s" in r:
+        fa = r.get("false_alarms_per_min")
+        echo(f"faults from {r['fault_start_s']:g} s into an episode; clean running: "
+             + (f"{fa:.2f} alarms/min at the threshold, " if fa is not None else "")
+             + f"{r['cusum_false_alarms_per_min']:.2f} alarms/min of the CUSUM (over {r['clean_minutes']:.1f} min)")
+        echo(f"{'fault':<20} {'AUROC':>6} {'first alarm':>12} {'flagged':>8} {'CUSUM alarm':>12}")
+        fmt = lambda v, unit="s": "never" if v is None else f"{v:.2f} {unit}"  # noqa: E731
+        for fault in FAULTS:
+            flagged = r.get(f"flagged_{fault}")
+            a = r[f"auroc_{fault}"]
+            echo(f"{fault:<20} {'n/a' if a is None else f'{a:.3f}':>6} {fmt(r.get(f'first_alarm_s_{fault}')):>12} "
+                 f"{'' if flagged is None else f'{100 * flagged:.0f} %':>8} {fmt(r[f'cusum_first_alarm_s_{fault}']):>12}")
     echo(json.dumps(r))

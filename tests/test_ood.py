@@ -26,3 +26,7 @@ def test_bench_ood_prints_the_detector_figures_json_last(hopper_model, datasets_
     assert r["auroc_noise"] >= 0.9 and r["auroc_shuffled"] >= 0.8, r
     assert r["detected"]["noise"] > r["false_alarm_rate"] and r["detected"]["shuffled"] > r["false_alarm_rate"], r
     assert "AUROC against noise" in proc.stdout
+    from dmgdp_tools.ood import FAULTS
+
+    assert len(FAULTS) >= 10 and all(f"auroc_{f}" in r and f"first_alarm_s_{f}" in r for f in FAULTS), r
+    assert r["cusum_false_alarms_per_min"] >= 0 and "CUSUM alarm" in proc.stdout
