@@ -10,20 +10,24 @@ import sys
 from dmgdp_core.config import ACTOR_UPDATES, ALGORITHMS, PRECISIONS
 
 
+def _run_arguments(p, steps_default: int | None, steps_help: str) -> None:
+    """The arguments every training run takes: its folder, length, seed, evaluations, resume, overrides."""
+    p.add_argument("--run-dir", dest="out", required=True, help="run folder (checkpoint.pt, metrics.csv, tb/, PNG)")
+    p.add_argument("--steps", type=int, default=steps_default, help=steps_help)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--eval-every", type=int, help="steps between evaluations (0: none)")
+    p.add_argument("--eval-episodes", type=int)
+    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any TrainConfig field, e.g. --set lam=2.0 (repeatable)")
+
+
 def _train_args(sub) -> None:
     p = sub.add_parser("train", help="train offline on a Minari dataset")
     p.add_argument("--dataset", required=True, help="Minari id (in MINARI_DATASETS_PATH) or dataset folder")
     p.add_argument("--algo", default="dmgdp", choices=sorted(ALGORITHMS))
-    p.add_argument("--steps", type=int, help="gradient steps (default: the config's)")
-    p.add_argument("--run-dir", dest="out", required=True,
-                   help="run folder (checkpoint.pt, metrics.csv, tb/, PNG)")
-    p.add_argument("--seed", type=int)
     p.add_argument("--device", help="cpu, cuda, cuda:1 ...")
-    p.add_argument("--eval-every", type=int, help="steps between evaluations (0: none)")
-    p.add_argument("--eval-episodes", type=int)
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any TrainConfig field, e.g. --set lam=2.0 (repeatable)")
+    _run_arguments(p, None, "gradient steps (default: the config's)")
     p.set_defaults(func=_train)
 
 
@@ -45,14 +49,7 @@ def _distill_args(sub) -> None:
     p = sub.add_parser("distill", help="a one-step student for a finished chain checkpoint: its teacher and D "
                        "frozen, the critics trained on with the student's targets")
     p.add_argument("checkpoint", help="a finished checkpoint.pt of a diffusion (chain) policy")
-    p.add_argument("--run-dir", dest="out", required=True, help="run folder of the student")
-    p.add_argument("--steps", type=int, default=30_000, help="gradient steps of the student")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--eval-every", type=int, help="steps between evaluations (0: none)")
-    p.add_argument("--eval-episodes", type=int)
-    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a TrainConfig field of the student's run, e.g. --set distill_weight=3")
+    _run_arguments(p, 30_000, "gradient steps of the student")
     p.set_defaults(func=_distill)
 
 
