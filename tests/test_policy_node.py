@@ -28,8 +28,12 @@ OBS = np.linspace(-1.0, 1.0, 7)
 def test_actions_equal_the_runtime_and_bad_observations_are_dropped(start, node_models):
     node, probe = start(model_path=node_models["k4"], seed=3)
     reference = PolicyRuntime(node_models["k4"], seed=3)
-    assert "WARN" in node.log() and "no bounds to check" in node.log()  # the test models are --unbounded
-    assert "no action_min / action_max: the command limits are the model file's" in node.log()
+    # the test models are --unbounded, and no limits are given: both said at WARN (the log may lag DDS)
+    deadline = time.monotonic() + 10.0
+    while "no action_min / action_max" not in node.log() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert "WARN" in node.log() and "no bounds to check" in node.log(), node.log()
+    assert "no action_min / action_max: the command limits are the model file's" in node.log(), node.log()
     for k in range(3):
         obs = OBS * (k + 1) / 3
         np.testing.assert_allclose(probe.request(obs), reference.act(obs).action, rtol=0, atol=1e-7)
