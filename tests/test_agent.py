@@ -47,12 +47,19 @@ def test_policy_delay_updates_the_actor_every_d_steps(buffer):
 
 
 def test_confidence_weight_enters_the_dmgdp_update_and_not_the_ablation(buffer):
+    """A ratio pinned to 1.7 by its bounds weighs the BC term of every sample with a second pair by 1.7;
+    the ablation's weight is 1 and its BC term the unweighted one."""
     gen = torch.Generator().manual_seed(0)
     batch = buffer.sample(64, gen)
-    with_conf = Agent(small_config("dmgdp"), 5, 2).update(batch)
+    pinned = Agent(small_config("dmgdp", confidence_min=1.7, confidence_max=1.7), 5, 2).update(batch)
     without = Agent(small_config("dmgdp-noconf"), 5, 2).update(batch)
-    assert with_conf["disc/confidence"].item() != pytest.approx(1.0)
+    # samples without a second pair (an episode's end) keep weight 1 (losses.confidence_weight)
+    expected = torch.where(batch.mask > 0, 1.7, 1.0).mean().item()
+    assert (batch.mask == 0).any() and pinned["disc/confidence"].item() == pytest.approx(expected)
+    assert pinned["losses/bc_loss_unweighted"].item() < pinned["losses/bc_loss"].item() \
+        < 1.7 * pinned["losses/bc_loss_unweighted"].item()
     assert without["disc/confidence"].item() == pytest.approx(1.0)
+    assert without["losses/bc_loss"].item() == pytest.approx(without["losses/bc_loss_unweighted"].item(), rel=1e-6)
 
 
 def test_ema_actor_copies_before_ema_start_then_averages(buffer):

@@ -120,7 +120,11 @@ def test_bench_ros_compares_a_fleet_node_with_single_robot_nodes(ros, node_model
     for setup in ("fleet", "single"):
         for key in ("rtt_p50_us", "rtt_p99_us", "late_fraction", "max_rate_hz", "rss_mb", "actions_per_s"):
             assert np.isfinite(result[f"{setup}_{key}"]), (setup, key, result)
-        assert result[f"{setup}_actions_per_s"] > 0 and result[f"{setup}_rss_mb"] > 10
+        # one action per observation: 2 robots x 20 Hz at most (a little slack for the window's edges),
+        # and on a loaded machine still a good share of it
+        assert 0.2 * 40 <= result[f"{setup}_actions_per_s"] <= 1.25 * 40, (setup, result)
+        assert 0 < result[f"{setup}_rtt_p50_us"] <= result[f"{setup}_rtt_p99_us"], (setup, result)
+        assert 0.0 <= result[f"{setup}_late_fraction"] <= 1.0 and result[f"{setup}_rss_mb"] > 10
     assert result["single_rss_mb"] > result["fleet_rss_mb"]  # two processes against one
 
 
