@@ -294,3 +294,25 @@ def test_the_shutdown_transition_ends_the_process(ros, node_env, node_models, tm
     finally:
         probe.close()
         node.stop(timeout=5.0)
+
+
+def test_observations_missing_from_a_stamped_stream_are_counted(start, node_models):
+    """A JointState stream at 100 Hz (by its stamps) with every fifth message never sent: the node counts
+    the gaps as lost observations (what a KEEP_LAST queue overwrites leaves the same gaps)."""
+    from rclpy.duration import Duration
+    from sensor_msgs.msg import JointState
+
+    joints = [f"j{i}" for i in range(7)]
+    node, probe = start(joint_state=True, model_path=node_models["k1"], observation_type="joint_state",
+                        joint_names=joints, joint_state_fields=["position"])
+    t0 = probe.node.get_clock().now()
+    sent = 0
+    for k in range(30):
+        if k % 5 == 4:
+            continue  # lost on the way
+        msg = JointState(name=joints, position=[float(v) for v in OBS])
+        msg.header.stamp = (t0 + Duration(nanoseconds=10_000_000 * k)).to_msg()
+        probe.request(msg)
+        sent += 1
+    status = probe.status_where(lambda v: v["processed"] == str(sent))
+    assert status["lost_observations"] == "5", status  # the gaps after k = 3, 8, ..., 23 (29 is never followed)

@@ -98,6 +98,7 @@ class Robot:
         """A new episode: no previous observation (the OOD pair), no last action, no pending observation."""
         self.latest = self.last_obs_time = None  # guarded
         self.nonfinite_in_row = 0
+        self.last_stamp_s = self.stamp_period_s = None  # count_gaps
         self.latest_stamp, self.latest_sequence = None, 0  # the observation's header stamp, its number
         self.new_observation = False  # guarded
         self.last_action = self.last_action_time = None  # guarded
@@ -156,6 +157,7 @@ class Robot:
     def serve(self, read, msg) -> None:
         """read() -> the observation's values; checked, recorded, and acted on in event mode."""
         runtime = self.node.runtime
+        self.count_gaps(msg)
         try:
             self.check_age(msg)
             values = read()
@@ -189,6 +191,23 @@ class Robot:
                                             + ("" if self.armed else ": disarmed until ~/enable"))
         if self.p.mode == "event" and self.serving():
             self.node.request_inference(self)
+
+    def count_gaps(self, msg) -> None:
+        """Observations lost before the node saw them (a KEEP_LAST queue overwritten, a sender's drop),
+        estimated from the stamps of a stamped input: a gap of n periods counts n - 1. Unstamped inputs
+        cannot tell; they are not counted."""
+        stamp = getattr(getattr(msg, "header", None), "stamp", None)
+        if stamp is None or (stamp.sec == 0 and stamp.nanosec == 0):
+            return
+        t = stamp.sec + stamp.nanosec * 1e-9
+        last, self.last_stamp_s = self.last_stamp_s, t
+        if last is None or t <= last:
+            return
+        dt, period = t - last, self.stamp_period_s
+        if period is not None and dt > 1.5 * period:
+            self.counters["lost_observations"] += int(round(dt / period)) - 1
+        else:  # the input's own period, from the intervals without a gap
+            self.stamp_period_s = dt if period is None else (1 - RATE_SMOOTHING) * period + RATE_SMOOTHING * dt
 
     def check_age(self, msg) -> None:
         """A stamped input older than max_observation_age_s by the node's clock (or as far ahead) is stale;
@@ -253,7 +272,7 @@ class Robot:
         afresh, as at start: it counts from the first observation after activation."""
         self.armed, self.stale, self.holding = True, False, False
         self.latest, self.new_observation, self.waiting, self.period_s = None, False, None, None
-        self.last_obs_time = None
+        self.last_obs_time = self.last_stamp_s = None
         self.nonfinite_in_row = 0
         self.stream.reset()
 
@@ -385,7 +404,7 @@ class Robot:
         values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
                   **{k: str(counters[k]) for k in ("received", "processed", "dropped_malformed", "dropped_nonfinite",
                                                     "dropped_out_of_bounds", "served_out_of_bounds",
-                                                    "dropped_stale_source", "dropped_stale_stamp", "safe_actions", "nonfinite_actions",
+                                                    "dropped_stale_source", "dropped_stale_stamp", "lost_observations", "safe_actions", "nonfinite_actions",
                                                     "inference_errors", "timeouts", "reloads", "reloads_refused",
                                                     "resets", "incompatible_qos_observation",
                                                     "incompatible_qos_action", "batches",
