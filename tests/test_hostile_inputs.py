@@ -4,6 +4,7 @@ observations never reach an actuator at full scale, and every node parameter is 
 from __future__ import annotations
 
 import json
+import time
 import os
 
 import numpy as np
@@ -69,6 +70,8 @@ def models(tmp_path_factory):
                                                          C.META_ACTION_HIGH: "[1, 1]"})
     paths["garbled"] = edited(base, root / "garbled.onnx", **{C.META_ACTION_LOW: "[-1, oops"})
     # NaN far outside the trial's points (within +-1 of zero for a model without bounds): it loads
+    paths["refs"] = edited(base, root / "refs.onnx", **{C.META_REF_SCORES: "5"})  # a number, not two
+    paths["k_huge"] = edited(onnx.load(str(paths["k4"])), root / "k_huge.onnx", **{C.META_CANDIDATES: str(10**12)})
     paths["nan"] = nan_below(base, root / "nan.onnx", -1.5)
     paths["nan_often"] = nan_below(base, root / "nan_often.onnx", 0.0)  # NaN on half the data: refused
     data_range = json.dumps({"low": [-2.0, -1.0, 0.0], "high": [2.0, 1.0, 1.0]})  # the tiny data's action box
@@ -82,7 +85,9 @@ def models(tmp_path_factory):
 @pytest.mark.parametrize("name, message", [("n4", "the graph's noise has shape"), ("k7", "the graph's noise"),
                                            ("act2", "the graph's"), ("garbled", "unreadable metadata"),
                                            ("wide", "wider than its training data's actions"),
-                                           ("nan_often", "non-finite values on")])
+                                           ("nan_often", "non-finite values on"),
+                                           ("refs", "unreadable metadata dmgdp.max_episode_steps=.* or dmgdp.ref_scores='5'"),
+                                           ("k_huge", "1 <= K <= 4096")])
 def test_metadata_that_disagrees_with_the_graph_is_refused_at_load(models, name, message):
     with pytest.raises(ModelError, match=message):
         PolicyRuntime(models[name])
@@ -228,11 +233,35 @@ def test_arguments_rcl_cannot_parse_are_a_fatal_and_exit_1(node_env, models, tmp
 @pytest.mark.parametrize("model, extra, message", [
     ("n4", {}, "the graph's noise has shape"),
     ("k1", {"model_sha256": "ab" * 32}, "expected " + "ab" * 32),
+    ("refs", {}, "dmgdp.ref_scores='5'"),
+    ("k_huge", {}, "1 <= K <= 4096"),
+    ("refs", {"autostart": False}, None),  # under a lifecycle manager: configure fails, said in one line
 ])
-def test_a_model_that_fails_its_own_checks_never_starts(node_env, models, tmp_path, model, extra, message):
+def test_a_model_that_fails_its_own_checks_never_starts(ros, node_env, models, tmp_path, model, extra, message):
+    """One FATAL line naming what is wrong, exit 1; under the lifecycle, configure fails and says why."""
     node = NodeProcess("policy_node", params(model_path=models[model], **extra), tmp_path / "node.log", env=node_env)
+    if message is None:
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+
+        from tests.ros_helpers import Probe, _call
+
+        probe = Probe()
+        try:
+            answer = _call(probe, ChangeState, "/policy_node/change_state",
+                           ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CONFIGURE)))
+            assert not answer.success
+            deadline = time.monotonic() + 10.0
+            while "cannot configure" not in node.log() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert "FATAL" in node.log() and "dmgdp.ref_scores='5'" in node.log(), node.log()
+        finally:
+            probe.close()
+            node.stop(timeout=10.0)
+        return
     assert node.proc.wait(60) == 1
     assert message in node.log() and "Traceback" not in node.log()
+    assert len([line for line in node.log().splitlines() if line.strip()]) == 1, node.log()
 
 
 def test_an_integer_rate_is_a_rate_and_a_pinned_node_refuses_every_other_file(start, models):

@@ -87,6 +87,9 @@ def test_an_incompatible_action_qos_is_reported(ros, node_env, node_models, tmp_
         status = probe.status_where(lambda v: int(v["incompatible_qos_action"]) > 0, timeout=30.0)
         assert status["incompatible_qos_observation"] == "0"
         assert "incompatible" in node.log()
+        # and the robot's status says so at WARN (OK would hide a controller that never gets a command)
+        warned = probe.status_where(lambda v: v["level"] == b"\x01" or v["level"] == 1, timeout=10.0)
+        assert "incompatible QoS on the action topic" in warned["message"], warned
     finally:
         probe.close()
         assert node.stop(signal.SIGINT) == 0, node.log()
