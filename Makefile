@@ -20,7 +20,7 @@ setup: $(STAMP)
 # requirements.lock pins every dependency to the versions the suite passed with (`make lock` rewrites it).
 $(STAMP): pyproject.toml dmgdp_ros/setup.py sim_bridge/setup.py requirements.lock
 	test -x $(PYTHON) || python3 -m venv $(VENV)
-	$(PYTHON) -m pip install --quiet --disable-pip-version-check -c requirements.lock -e ".[train,ros,sim,dev]"
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check -c requirements.lock -e ".[train,ros,sim,ogbench,dev]"
 	$(PYTHON) -m pip install --quiet --disable-pip-version-check -c requirements.lock \
 		--config-settings editable_mode=compat -e ./dmgdp_ros -e ./sim_bridge
 	touch $(STAMP)

@@ -10,7 +10,8 @@ import torch
 
 from .agent import Agent
 from .config import TrainConfig
-from .data import Normalizer, Transitions
+from .data import Normalizer
+from .transitions import Transitions
 from .replay import ReplayBuffer
 
 

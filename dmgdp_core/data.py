@@ -1,66 +1,19 @@
-"""Offline data: Minari datasets -> transitions with the neighbour pair, and normalisation (torch-free;
-sampling on the device is `replay.py`).
-
-A transition t of an episode holds (s_t, a_t, r_t, s_{t+1}, a_{t+1}); (s_{t+1}, a_{t+1}) is the
-neighbour the stacked discriminator sees (Prop. 3). At an episode's last step there is no a_{t+1}:
-`has_next` is False there and the discriminator terms skip that sample. Terminations and
-time-limit truncations are kept apart; only terminations stop bootstrapping.
-"""
+"""Minari datasets -> transitions (transitions.py), OGBench's by name (ogbench_data.py), and the
+observation normaliser (torch-free; sampling on the device is `replay.py`)."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, NamedTuple
 
 import numpy as np
 
-from dmgdp_runtime.runtime import action_scale
-
 from dmgdp_runtime.goals import flatten, observation_parts, space_sizes
 
-
-class DatasetError(ValueError):
-    """A dataset that is missing, empty or malformed; the message says what was expected."""
-
-
-@dataclass
-class Transitions:
-    observations: np.ndarray  # [N, S] float32
-    actions: np.ndarray  # [N, A] float32, normalised to [-1, 1]
-    rewards: np.ndarray  # [N]
-    next_observations: np.ndarray  # [N, S]
-    next_actions: np.ndarray  # [N, A]; a copy of `actions` where has_next is False
-    terminals: np.ndarray  # [N] bool
-    truncations: np.ndarray  # [N] bool
-    has_next: np.ndarray  # [N] bool
-
-    def __len__(self) -> int:
-        return len(self.rewards)
-
-
-@dataclass
-class DatasetInfo:
-    dataset_id: str
-    env_id: str | None
-    max_episode_steps: int | None  # the time limit the data was recorded with
-    obs_dim: int
-    act_dim: int
-    action_low: list[float]
-    action_high: list[float]
-    ref_min_score: float | None
-    ref_max_score: float | None
-    episodes: int
-    transitions: int
-    sha256: str  # of the dataset's data file, so a checkpoint names exactly what it learnt from
-    # goal-reaching data (dict observations): [[part, size], ...] in the flattened order (goals.py)
-    observation_parts: list | None = None
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+from .ogbench_data import is_ogbench_dataset, load_ogbench
+from .transitions import DatasetError, DatasetInfo, Episode, Transitions, file_sha256, transitions_from_episodes
 
 
 @dataclass
@@ -86,59 +39,6 @@ class Normalizer:
         return cls(np.asarray(d["obs_mean"], np.float32), np.asarray(d["obs_std"], np.float32))
 
 
-class Episode(NamedTuple):
-    observations: np.ndarray  # [T + 1, S]
-    actions: np.ndarray  # [T, A]
-    rewards: np.ndarray  # [T]
-    terminations: np.ndarray  # [T]
-    truncations: np.ndarray  # [T]
-
-
-def transitions_from_episodes(episodes: Iterable[Episode], action_low: np.ndarray,
-                              action_high: np.ndarray) -> Transitions:
-    """Flatten episodes into transitions, with a_{t+1} of the same episode as the neighbour action."""
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in Transitions.__dataclass_fields__}
-    center, half = action_scale(action_low, action_high)
-    for n, ep in enumerate(episodes):
-        _check_episode(n, ep)
-        acts = ((np.asarray(ep.actions, np.float64) - center) / half).astype(np.float32)
-        steps = len(acts)
-        has_next = np.ones(steps, bool)
-        has_next[-1] = False
-        parts["observations"].append(ep.observations[:-1])
-        parts["next_observations"].append(ep.observations[1:])
-        parts["actions"].append(acts)
-        parts["next_actions"].append(np.concatenate([acts[1:], acts[-1:]]))
-        parts["rewards"].append(ep.rewards)
-        parts["terminals"].append(np.asarray(ep.terminations, bool))
-        parts["truncations"].append(np.asarray(ep.truncations, bool))
-        parts["has_next"].append(has_next)
-    if not parts["rewards"]:
-        raise DatasetError("dataset has no episodes: expected at least one episode with one step or more")
-    cat = {k: np.concatenate(v) for k, v in parts.items()}
-    for k in ("observations", "next_observations", "actions", "next_actions", "rewards"):
-        cat[k] = cat[k].astype(np.float32)
-    return Transitions(**cat)
-
-
-def _check_episode(n: int, ep: Episode) -> None:
-    obs, acts = np.asarray(ep.observations), np.asarray(ep.actions)
-    steps = len(acts)
-    if obs.ndim != 2 or acts.ndim != 2:
-        raise DatasetError(f"episode {n}: expected flat Box observations [T+1, S] and actions [T, A], "
-                           f"got shapes {obs.shape} and {acts.shape}")
-    if steps == 0:
-        raise DatasetError(f"episode {n} has no steps: expected at least one")
-    if len(obs) != steps + 1:
-        raise DatasetError(f"episode {n}: expected {steps + 1} observations for {steps} actions, got {len(obs)}")
-    for name in ("rewards", "terminations", "truncations"):
-        if len(getattr(ep, name)) != steps:
-            raise DatasetError(f"episode {n}: expected {steps} {name}, got {len(getattr(ep, name))}")
-    for name, arr in (("observations", obs), ("actions", acts), ("rewards", np.asarray(ep.rewards))):
-        if not np.isfinite(arr).all():
-            raise DatasetError(f"episode {n}: {name} hold NaN or Inf values")
-
-
 def open_dataset(id_or_path: str):
     """The MinariDataset (metadata only, no episodes read), or a DatasetError naming what is missing."""
     import minari  # Minari (with h5py and Gymnasium) loads only when data is read
@@ -161,7 +61,10 @@ def open_dataset(id_or_path: str):
 
 
 def load_dataset(id_or_path: str) -> tuple[Transitions, DatasetInfo]:
-    """A Minari dataset by id (looked up in MINARI_DATASETS_PATH) or by its folder."""
+    """A Minari dataset by id (looked up in MINARI_DATASETS_PATH) or by its folder; `ogbench:<name>` an
+    OGBench singletask dataset (ogbench_data.py)."""
+    if is_ogbench_dataset(id_or_path):
+        return load_ogbench(id_or_path)
     dataset = open_dataset(id_or_path)
     low, high = _action_bounds(id_or_path, dataset)
     if dataset.total_episodes == 0:
@@ -193,7 +96,7 @@ def load_dataset(id_or_path: str) -> tuple[Transitions, DatasetInfo]:
         action_low=low.tolist(), action_high=high.tolist(),
         ref_min_score=meta.get("ref_min_score"), ref_max_score=meta.get("ref_max_score"),
         episodes=len(episodes), transitions=len(transitions),
-        sha256=_file_sha256(Path(spec.data_path) / "main_data.hdf5"),
+        sha256=file_sha256(Path(spec.data_path) / "main_data.hdf5"),
         observation_parts=[list(part) for part in parts] if parts else None,
     )
     return transitions, info
@@ -213,11 +116,3 @@ def _action_bounds(name: str, dataset) -> tuple[np.ndarray, np.ndarray]:
 def _metadata(dataset) -> dict:
     meta_file = Path(dataset.spec.data_path) / "metadata.json"
     return json.loads(meta_file.read_text()) if meta_file.exists() else {}
-
-
-def _file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()

@@ -8,9 +8,10 @@ import numpy as np
 import torch
 
 from .config import DISC_PAIRS
-from .data import Normalizer, Transitions
+from .data import Normalizer
 
 
+from .transitions import Transitions
 class Batch(NamedTuple):
     obs: torch.Tensor  # [B, S] normalised
     act: torch.Tensor  # [B, A]

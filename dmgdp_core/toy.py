@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from .config import TrainConfig
-from .data import DatasetInfo, Episode, transitions_from_episodes
+from .transitions import DatasetInfo, Episode, transitions_from_episodes
 from .plots import pyplot
 from .train import Trainer
 

@@ -18,7 +18,8 @@ from .agent import Agent
 from .checkpoint import CheckpointError, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .config import TrainConfig
 from .plots import plot_learning_curves
-from .data import DatasetInfo, Normalizer, Transitions, load_dataset
+from .data import Normalizer, load_dataset
+from .transitions import DatasetInfo, Transitions
 from .replay import ReplayBuffer
 from .evaluate import TorchPolicy
 from dmgdp_runtime.rollout import run_episodes

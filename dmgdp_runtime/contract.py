@@ -68,7 +68,8 @@ META_OOD_THRESHOLD = "dmgdp.ood_threshold"  # default alarm threshold: the 1 % q
 # widened by OBS_BOUNDS_MARGIN times their range on each side. Outside them the model knows nothing.
 META_OBS_BOUNDS = "dmgdp.observation_bounds"
 # JSON {"low": [..], "high": [..]}: the training data's actions' min and max (environment units). The
-# runtime refuses action bounds wider than this range (by more than ACTION_RANGE_SLACK of its span).
+# runtime serves actions within this range widened by ACTION_RANGE_SLACK of its span (the model's
+# bounds narrowed to it), and refuses bounds wider than it by more than its span.
 META_DATA_ACTION_RANGE = "dmgdp.data_action_range"
 ACTION_RANGE_SLACK = 0.05
 # set (to why) when a model was exported without its training data (`dmgdp export --unbounded`): it has

@@ -10,7 +10,8 @@ import numpy as np
 
 from .runtime import PolicyRuntime
 
-from .goals import flatten, observation_parts, register_envs, space_sizes
+from . import envs
+from .goals import flatten, observation_parts, space_sizes
 from .scores import normalized_score, sample_std
 
 
@@ -37,18 +38,16 @@ class EvalResult:
 def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
                  ref: tuple[float, float] | None = None, max_episode_steps: int | None = None) -> EvalResult:
     """Roll out `episodes` episodes, seeds seed, seed + 1, ..., in a fresh Gymnasium env. A goal-reaching
-    env's dict observation reaches the policy flattened (goals.py); its success is counted."""
-    import gymnasium as gym  # the [sim] extra: a runtime-only install imports this module without it
-
-    register_envs()
-    env = gym.make(env_id, max_episode_steps=max_episode_steps)
+    env's dict observation reaches the policy flattened (goals.py); an env that reports
+    `info["success"]` (mazes, OGBench) has its success counted."""
+    env = envs.make_env(env_id, max_episode_steps)
     parts = (observation_parts(env_id, space_sizes(env.observation_space))
              if hasattr(env.observation_space, "spaces") else None)
-    returns, lengths, successes = [], [], []
+    returns, lengths, successes, reports_success = [], [], [], False
     start = time.perf_counter()
     try:
         for k in range(episodes):
-            obs, _ = env.reset(seed=seed + k)
+            obs, _ = envs.reset(env, seed + k)
             if hasattr(policy, "reset"):  # a new episode: e.g. the runtime's OOD pair starts again
                 policy.reset()
             total, steps, done, success = 0.0, 0, False, False
@@ -56,6 +55,7 @@ def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
                 obs, reward, terminated, truncated, info = env.step(policy(flatten(obs, parts) if parts else obs))
                 total += float(reward)
                 steps += 1
+                reports_success = reports_success or "success" in info
                 success = success or bool(info.get("success", False))
                 done = terminated or truncated
             returns.append(total)
@@ -64,7 +64,7 @@ def run_episodes(policy, env_id: str, episodes: int, seed: int = 0,
     finally:
         env.close()
     normalized = [normalized_score(r, ref) for r in returns] if ref else None
-    return EvalResult(returns, lengths, normalized, time.perf_counter() - start, successes if parts else None)
+    return EvalResult(returns, lengths, normalized, time.perf_counter() - start, successes if reports_success else None)
 
 
 class OnnxPolicy:
@@ -98,10 +98,9 @@ def actuated_joint_names(env_id: str | None) -> list[str] | None:
     if not env_id:
         return None
     try:
-        import gymnasium as gym
         import mujoco
 
-        env = gym.make(env_id)
+        env = envs.make_env(env_id)
     except Exception:  # not installed, not registered: the model simply carries no joint names
         return None
     try:

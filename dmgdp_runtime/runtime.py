@@ -92,7 +92,12 @@ class PolicyRuntime:
         self._check_contract()
         self._check_graph_shapes()
         self._check_expected(obs_dim, act_dim, action_low, action_high)
-        self._trial_inference()
+        self._trial_inference()  # the graph's actions within its own bounds
+        if self._data_actions is not None:
+            # served actions stay within what the data did (an environment's box the data never filled,
+            # such as a gripper command that stays below 1): the bounds narrowed to it; `_run` clips
+            self.action_low = np.maximum(self.action_low, self._data_actions[0]).astype(np.float32)
+            self.action_high = np.minimum(self.action_high, self._data_actions[1]).astype(np.float32)
         self.stream = PolicyStream(seed)  # the single robot's: `act` without prev_* uses and advances it
 
     # ------------------------------------------------------------------ metadata
@@ -128,15 +133,18 @@ class PolicyRuntime:
                 or not (self.action_low <= self.action_high).all():
             raise ModelError(f"model {self.path}: action bounds {self.action_low.tolist()}..{self.action_high.tolist()} "
                              f"do not fit act_dim = {self.act_dim}")
-        data_range = self._json_meta(C.META_DATA_ACTION_RANGE)
+        data_range, self._data_actions = self._json_meta(C.META_DATA_ACTION_RANGE), None
         if data_range is not None:
             low, high = (np.asarray(data_range.get(k), np.float64) for k in ("low", "high"))
             if low.shape != (self.act_dim,) or high.shape != (self.act_dim,):
                 raise ModelError(f"model {self.path}: the data's action range does not fit act_dim = {self.act_dim}")
-            slack = C.ACTION_RANGE_SLACK * np.maximum(high - low, 1e-6)
-            if (self.action_low < low - slack).any() or (self.action_high > high + slack).any():
+            span = np.maximum(high - low, 1e-6)
+            if (self.action_low < low - span).any() or (self.action_high > high + span).any():
                 raise ModelError(f"model {self.path}: action bounds {self.action_low.tolist()}..{self.action_high.tolist()} "
-                                 f"are wider than its training data's actions {low.tolist()}..{high.tolist()}")
+                                 f"are wider than its training data's actions {low.tolist()}..{high.tolist()} "
+                                 "by more than their range")
+            slack = C.ACTION_RANGE_SLACK * span
+            self._data_actions = (low - slack, high + slack)
         if self.obs_low is not None and (self.obs_low.shape != (self.obs_dim,) or self.obs_high.shape != (self.obs_dim,)
                                          or not (self.obs_low < self.obs_high).all()):
             raise ModelError(f"model {self.path}: observation bounds do not fit obs_dim = {self.obs_dim}")
@@ -375,6 +383,7 @@ class PolicyRuntime:
     def _run(self, inside, obs, prev_obs, prev_act, noise):
         action, q, ood = self.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise,
                                                  C.PREV_OBSERVATION: prev_obs, C.PREV_ACTION: prev_act})
+        action = np.clip(action, self.action_low, self.action_high)  # NaN stays NaN: the node's check sees it
         # A NaN OOD score, or any observation outside the bounds (even clipped), scores 0.
         keep = np.isfinite(ood) & inside
         if not keep.all():

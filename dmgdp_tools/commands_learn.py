@@ -274,7 +274,7 @@ def _sweep_args(sub) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from dmgdp_core.data import DatasetError
+    from dmgdp_core.transitions import DatasetError
     from .sweep import SweepConfig, run_sweep
 
     config = SweepConfig.load(args.config)

@@ -192,6 +192,28 @@ def _combine_datasets(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ogbench_data_args(sub) -> None:
+    p = sub.add_parser("ogbench-data", help="regenerate an OGBench play dataset offline with the wheel's oracles "
+                       "(seeded, checksummed; the [ogbench] extra)")
+    p.add_argument("dataset", help="play dataset name, e.g. cube-single-play-v0, scene-play-v0, puzzle-3x3-play-v0")
+    p.add_argument("--episodes", type=int, default=None, help="training episodes (default: the published 1000)")
+    p.add_argument("--episode-steps", type=int, default=None, help="steps per episode (default: the published 1001)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--root", help="cache folder (default: DMGDP_OGBENCH_DIR or ~/.cache/dmgdp/ogbench)")
+    p.set_defaults(func=_ogbench_data)
+
+
+def _ogbench_data(args: argparse.Namespace) -> int:
+    from . import ogbench_generate as gen
+
+    summary = gen.generate(args.dataset, episodes=args.episodes or gen.PLAY_EPISODES, seed=args.seed, root=args.root,
+                           episode_steps=args.episode_steps or gen.EPISODE_STEPS)
+    print(f"wrote {summary['path']}: {summary['steps']} steps in {summary['episodes']} episodes "
+          f"(+ {summary['val_episodes']} validation), sha256 {summary['sha256']}")
+    print(json.dumps(summary))
+    return 0
+
+
 def _print_dataset_summary(verb: str, summary: dict, source: str) -> int:
     """A new dataset's one line (collect, bag2minari), then its summary as JSON."""
     score = summary.get("normalized_score_mean")
@@ -220,5 +242,5 @@ def _bag2minari(args: argparse.Namespace) -> int:
 
 
 # (add_arguments) of each command, in `dmgdp --help` order; BENCHES: of each `dmgdp bench` command
-COMMANDS = [_closed_loop_args, _collect_args, _combine_datasets_args, _bag2minari_args]
+COMMANDS = [_closed_loop_args, _collect_args, _combine_datasets_args, _ogbench_data_args, _bag2minari_args]
 BENCHES = [_bench_closed_loop_args, _bench_inference_args, _bench_ood_args, _bench_ros_args]

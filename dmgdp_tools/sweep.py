@@ -164,9 +164,10 @@ def check_datasets(config: SweepConfig) -> None:
     the loader's message, instead of every trial failing twice. (A cluster's nodes may hold data the
     driver does not, so there the trials report it.)"""
     from dmgdp_core.data import open_dataset  # torch
+    from dmgdp_core.ogbench_data import is_ogbench_dataset, locate
 
     for dataset in config.datasets:
-        open_dataset(dataset)
+        locate(dataset) if is_ogbench_dataset(dataset) else open_dataset(dataset)
 
 
 def machine_description() -> dict[str, Any]:

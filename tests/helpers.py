@@ -9,7 +9,7 @@ from pathlib import Path
 
 from dmgdp_core.bench import synthetic_transitions
 from dmgdp_core.config import TrainConfig
-from dmgdp_core.data import DatasetInfo
+from dmgdp_core.transitions import DatasetInfo
 from dmgdp_core.train import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]

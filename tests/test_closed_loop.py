@@ -18,7 +18,7 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from dmgdp_core.bench import synthetic_transitions  # noqa: E402
 from dmgdp_core.config import TrainConfig  # noqa: E402
-from dmgdp_core.data import DatasetInfo  # noqa: E402
+from dmgdp_core.transitions import DatasetInfo  # noqa: E402
 from dmgdp_core.train import Trainer  # noqa: E402
 from export.onnx_export import export_checkpoint  # noqa: E402
 from tests.helpers import ROOT, run_cli  # noqa: E402

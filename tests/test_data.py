@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from dmgdp_core.data import DatasetError, Episode, Normalizer, load_dataset, transitions_from_episodes
+from dmgdp_core.data import Normalizer, load_dataset
+from dmgdp_core.transitions import DatasetError, Episode, transitions_from_episodes
 from dmgdp_core.replay import ReplayBuffer
 from tests.helpers import SHARED_DATASETS
 

@@ -76,6 +76,8 @@ def models(tmp_path_factory):
     paths["nan_often"] = nan_below(base, root / "nan_often.onnx", 0.0)  # NaN on half the data: refused
     data_range = json.dumps({"low": [-2.0, -1.0, 0.0], "high": [2.0, 1.0, 1.0]})  # the tiny data's action box
     paths["ranged"] = edited(base, root / "ranged.onnx", **{C.META_DATA_ACTION_RANGE: data_range})
+    narrow_range = json.dumps({"low": [-1.0, -0.5, 0.25], "high": [1.0, 0.5, 0.75]})  # data that never filled the box
+    paths["narrow"] = edited(base, root / "narrow.onnx", **{C.META_DATA_ACTION_RANGE: narrow_range})
     paths["wide"] = edited(base, root / "wide.onnx", **{C.META_DATA_ACTION_RANGE: data_range,
                                                          C.META_ACTION_LOW: json.dumps([-1e30] * 3),
                                                          C.META_ACTION_HIGH: json.dumps([1e30] * 3)})
@@ -95,6 +97,21 @@ def test_metadata_that_disagrees_with_the_graph_is_refused_at_load(models, name,
 
 def test_action_bounds_within_the_data_range_load(models):
     assert PolicyRuntime(models["ranged"]).action_high.tolist() == [2.0, 1.0, 1.0]
+
+
+def test_actions_are_served_within_the_data_range_when_the_data_never_filled_the_box(models):
+    """The same graph and noise: the narrow-data model serves the box model's actions clipped into the
+    data's range widened by ACTION_RANGE_SLACK of its span."""
+    box, narrow = PolicyRuntime(models["ranged"], seed=3), PolicyRuntime(models["narrow"], seed=3)
+    slack = C.ACTION_RANGE_SLACK * np.array([2.0, 1.0, 0.5])
+    low, high = np.array([-1.0, -0.5, 0.25]) - slack, np.array([1.0, 0.5, 0.75]) + slack
+    np.testing.assert_allclose(narrow.action_low, low, rtol=1e-6)
+    np.testing.assert_allclose(narrow.action_high, high, rtol=1e-6)
+    obs = np.random.default_rng(0).normal(size=(200, OBS_DIM)).astype(np.float32) * 2
+    wide_actions = np.stack([box.act(o).action for o in obs])
+    served = np.stack([narrow.act(o).action for o in obs])
+    assert ((wide_actions < low) | (wide_actions > high)).any()  # the clip has something to do
+    np.testing.assert_allclose(served, np.clip(wide_actions, low, high), atol=1e-6)
 
 
 def test_sha256_is_checked_when_expected(models):

@@ -217,6 +217,10 @@ def _run(args) -> int:
         except ValueError as exc:
             rclpy.logging.get_logger("sim_bridge").fatal(f"cannot start: {exc}")
             code = 1
+        except Exception as exc:  # an environment that cannot be made or stepped here: one line, not a traceback
+            first = str(exc).splitlines()[0] if str(exc) else "no message"
+            rclpy.logging.get_logger("sim_bridge").fatal(f"cannot start: {type(exc).__name__}: {first}")
+            code = 1
         else:
             code = 0 if node.run() else 1
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -16,26 +16,27 @@ from std_srvs.srv import Trigger
 
 from dmgdp_runtime import transition_msg
 from dmgdp_runtime.dds import WARN_EVERY_S, keep_last_qos, spin_until, wait_for_peer
-from dmgdp_runtime.goals import DESIRED_GOAL, flatten, observation_parts, register_envs, space_sizes
+from dmgdp_runtime import envs
+from dmgdp_runtime.goals import DESIRED_GOAL, flatten, observation_parts, space_sizes
 from dmgdp_runtime.scores import normalized_score
 
 TRANSITION_DEPTH = 1000  # reliable, kept for a recorder that reads slower than the simulation for a while
 
 
 def control_period(env) -> float:
-    """Seconds per env step: MuJoCo envs' dt, or a maze's inner robot's (PointMaze, AntMaze)."""
+    """Seconds per env step: MuJoCo envs' dt, a maze's inner robot's (PointMaze, AntMaze), or
+    OGBench's control timestep."""
     inner = env.unwrapped
     for name in ("point_env", "ant_env"):
         inner = getattr(inner, name, inner)
+    if not hasattr(inner, "dt") and hasattr(inner, "_control_timestep"):  # OGBench's manipulation envs
+        return float(inner._control_timestep)
     return float(inner.dt)
 
 
 def make_env(env_id: str, max_episode_steps: int, record_path: str, size: list[int]):
-    import gymnasium as gym  # the [sim] extra: loads MuJoCo, after the parameters were checked
-
-    register_envs()
     render = {"render_mode": "rgb_array", "width": size[0], "height": size[1]} if record_path else {}
-    return gym.make(env_id, max_episode_steps=max_episode_steps or None, **render)
+    return envs.make_env(env_id, max_episode_steps or None, **render)
 
 
 class EpisodeFailed(Exception):
@@ -57,6 +58,7 @@ class Episode:
     terminated: bool = False
     truncated: bool = False
     success: bool = False
+    reports_success: bool = False  # the env reports info["success"] (mazes, OGBench)
     failure: str | None = None
     frames: list | None = None
     sent: float = 0.0  # when its latest observation was published
@@ -182,7 +184,7 @@ class SimRobot:
 
     def start_episode(self) -> None:
         index = len(self.episodes)
-        obs, _ = self.env.reset(seed=self.seed + index)
+        obs, _ = envs.reset(self.env, self.seed + index)
         self.ep = Episode(index, self.seed + index, obs, np.zeros(self.act_dim), self.rejected)
         try:
             self.reset_policy()
@@ -205,6 +207,7 @@ class SimRobot:
         else:
             ep.missed += 1
         next_obs, reward, ep.terminated, ep.truncated, info = self.env.step(ep.action)
+        ep.reports_success = ep.reports_success or "success" in info
         ep.success = ep.success or bool(info.get("success", False))
         self._publish_transition(ep.obs, ep.action, reward, ep.terminated, ep.truncated, next_obs)
         ep.obs = next_obs
@@ -222,7 +225,7 @@ class SimRobot:
                    "length": ep.steps, "normalized_score": normalized_score(ep.total, self.node.ref),
                    "terminated": bool(ep.terminated), "truncated": bool(ep.truncated),
                    "failed": ep.failure is not None, "reason": ep.failure, "missed": ep.missed,
-                   **({"success": ep.success} if self.parts else {}),
+                   **({"success": ep.success} if ep.reports_success else {}),
                    "rejected": self.rejected - ep.rejected_before, "wall_s": time.perf_counter() - ep.started}
         self.episodes.append(summary)
         self.failure = self.failure or ep.failure
