@@ -58,6 +58,11 @@ def test_eval_reports_returns_and_normalised_score(trained, datasets_root):
     assert len(result["returns"]) == 2
     expected = 100 * (result["return_mean"] + 20.272305) / (3234.3 + 20.272305)
     assert result["normalized_score_mean"] == pytest.approx(expected)
+    again, other = (json.loads(run_cli("eval", str(trained / "checkpoint.pt"), "--episodes", "2", "--candidates", "5",
+                                       "--seed", seed, env_root=datasets_root).stdout.strip().splitlines()[-1])
+                    for seed in ("0", "1"))
+    assert again["returns"] == result["returns"]  # the seed fixes the episodes and the policy's noise
+    assert other["returns"] != result["returns"]
 
 
 def test_killed_run_resumes_to_the_same_parameters(datasets_root, tmp_path):
@@ -141,8 +146,9 @@ def test_toy_writes_figure1_png_and_json(tmp_path):
     run_cli("toy", "--out-dir", str(tmp_path / "toy"), "--steps", "40")
     summary = json.loads((tmp_path / "toy" / "figure1.json").read_text())
     assert set(summary["figures"]) == {"behaviour", "dmgdp", "dql", "td3bc-gan"}
-    for figures in summary["figures"].values():
-        assert 0 <= figures["high_reward_fraction"] <= 1 and 0 <= figures["off_support_fraction"] <= 1
+    behaviour = summary["figures"]["behaviour"]  # the data's own actions: on its support, 10 % in the centre
+    assert behaviour["off_support_fraction"] == 0.0
+    assert behaviour["high_reward_fraction"] == pytest.approx(0.1, abs=0.03)
     assert (tmp_path / "toy" / "figure1.png").stat().st_size > 10_000
 
 
