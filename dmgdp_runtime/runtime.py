@@ -155,6 +155,13 @@ class PolicyRuntime:
             raise ModelError(f"model {self.path}: form {self.form!r} with N = {self.n_timesteps} and K = {self.candidates} "
                              f"is not one this runtime serves (a chain with 1 <= N <= {C.MAX_TIMESTEPS} or a one-step model with N = 0, "
                              f"1 <= K <= {C.MAX_CANDIDATES})")
+        cusum = self._json_meta(C.META_OOD_CUSUM)
+        try:
+            self.ood_cusum = (float(cusum["drift"]), float(cusum["threshold"])) if cusum is not None else None
+        except (KeyError, TypeError, ValueError):
+            raise ModelError(f"model {self.path}: unreadable {C.META_OOD_CUSUM} {cusum!r}: expected drift and threshold") from None
+        if self.ood_cusum is not None and not (np.isfinite(self.ood_cusum).all() and self.ood_cusum[1] > 0):
+            raise ModelError(f"model {self.path}: {C.META_OOD_CUSUM} needs a finite drift and a threshold > 0")
         self.precision = self.metadata.get(C.META_PRECISION, "fp32")
         if self.precision not in C.PRECISIONS:
             raise ModelError(f"model {self.path} has precision {self.precision!r}, this runtime serves {list(C.PRECISIONS)}")
@@ -353,6 +360,8 @@ class PolicyRuntime:
         action, q, ood = self._run(inside, obs, prev_obs, prev_act, self._noise(self.stream.rng, len(obs)))
         # A non-finite output is never kept as the previous action (it would poison the next OOD pair).
         self.stream.prev = (obs, action) if np.isfinite(action).all() else None
+        if len(obs) == 1:
+            self._windowed(self.stream, ood[0])
         if np.ndim(observation) == 1:
             return PolicyOutput(action[0], float(q[0]), float(ood[0]))
         return PolicyOutput(action, q, ood)
@@ -370,9 +379,19 @@ class PolicyRuntime:
         prev_act = np.stack([s.prev[1] if s.prev is not None else mid for s in streams])
         noise = np.concatenate([self._noise(s.rng, 1) for s in streams])
         action, q, ood = self._run(inside, obs, prev_obs, prev_act, noise)
-        for stream, o, a in zip(streams, obs, action):
+        for stream, o, a, score in zip(streams, obs, action, ood):
             stream.prev = (o, a) if np.isfinite(a).all() else None
+            self._windowed(stream, score)
         return PolicyOutput(action, q, ood)
+
+    def _windowed(self, stream: "PolicyStream", score: float) -> None:
+        if self.ood_cusum is not None:
+            stream.cusum = cusum_step(stream.cusum, float(score), self.ood_cusum[0])
+
+    def persistent_ood(self, stream: "PolicyStream | None" = None) -> bool:
+        """The windowed score above its threshold: the stream's recent scores have stayed low for long."""
+        stream = stream or self.stream
+        return self.ood_cusum is not None and stream.cusum > self.ood_cusum[1]
 
     def _mid_action(self, rows: int) -> np.ndarray:
         return np.tile((self.action_low + self.action_high) / 2, (rows, 1)).astype(np.float32)
@@ -404,7 +423,17 @@ class PolicyStream:
     def __init__(self, seed: int | None = None):
         self.rng = np.random.default_rng(seed)
         self.prev: tuple[np.ndarray, np.ndarray] | None = None
+        self.cusum = 0.0  # the windowed OOD score (cusum_step)
 
     def reset(self) -> None:
-        """A new episode, or a stream that went stale: the next OOD pair starts again."""
+        """A new episode, or a stream that went stale: the next OOD pair and the windowed score start again."""
         self.prev = None
+        self.cusum = 0.0
+
+
+def cusum_step(total: float, score: float, drift: float) -> float:
+    """One step of the windowed OOD score: S_t = max(0, S_{t-1} - log(score_t) - drift). It grows while
+    the per-step score stays below exp(-drift), so a persistent shift that no single step shows adds up.
+    A non-finite score counts as the lowest (score 0 is clamped at 1e-12)."""
+    score = score if np.isfinite(score) else 0.0
+    return max(0.0, total - float(np.log(max(score, 1e-12))) - drift)

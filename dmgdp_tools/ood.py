@@ -16,8 +16,9 @@ own (same seed as the first clean one): sensor faults change what the policy obs
 what the simulator applies. For each: the AUROC of the steps after the fault against the clean steps,
 the time from the fault to the first step under the threshold (`first_alarm_s_<fault>`, None: never),
 and the share of its steps flagged; beside them, alarms per minute of clean running. The same numbers
-for a windowed statistic over the score, a CUSUM of -log(score) with its drift and threshold set on the
-clean episodes (`cusum_*`): where the per-step score misses a persistent fault, the sum may not.
+for the windowed score the model serves, a CUSUM of -log(score) with the drift and threshold its export
+set on the data (`dmgdp.ood_cusum`; for a model without them, set on every other clean episode), as
+`cusum_*`: where the per-step score misses a persistent fault, the sum may not.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import json
 
 import numpy as np
 
-from dmgdp_runtime.runtime import PolicyRuntime
+from dmgdp_runtime.runtime import PolicyRuntime, cusum_step
 
 from dmgdp_runtime.scores import auroc
 
@@ -159,11 +160,10 @@ def _faulted_roll_out(env, runtime, fault: str, seed: int, std: np.ndarray, dt: 
 
 
 def _cusum(scores: np.ndarray, drift: float) -> np.ndarray:
-    """S_t = max(0, S_{t-1} + (-log(score_t) - drift)): large while the score stays low for long."""
-    x = -np.log(np.maximum(scores, 1e-12)) - drift
-    out, total = np.empty_like(x), 0.0
-    for i, v in enumerate(x):
-        total = max(0.0, total + v)
+    """The windowed score along an episode, as a stream serves it (runtime.cusum_step)."""
+    out, total = np.empty(len(scores)), 0.0
+    for i, score in enumerate(scores):
+        total = cusum_step(total, float(score), drift)
         out[i] = total
     return out
 
@@ -175,16 +175,22 @@ def fault_figures(runtime, env, episodes_scores: list[np.ndarray], seed: int, st
     dt = float(env.unwrapped.dt)
     clean = np.concatenate([s[1:] for s in episodes_scores])
     threshold = runtime.ood_threshold
-    # the CUSUM is set on every other clean episode and its false alarms counted on the others (on the
-    # same one where there is only one: then its false-alarm figure is no measurement)
-    calibration, held_out = episodes_scores[0::2], episodes_scores[1::2] or episodes_scores
-    drift = float(np.quantile(-np.log(np.maximum(np.concatenate([s[1:] for s in calibration]), 1e-12)), 0.9))
-    h = max(float(_cusum(s[1:], drift).max()) for s in calibration) * 1.1 + 1e-6
+    if runtime.ood_cusum is not None:  # the windowed score the model serves, set at export on the data
+        drift, h = runtime.ood_cusum
+        held_out, source = episodes_scores, "served"
+    else:  # a model exported without it: set on every other clean episode, counted on the others (on the
+        # same one where there is only one: then its false-alarm figure is no measurement)
+        calibration, held_out = episodes_scores[0::2], episodes_scores[1::2] or episodes_scores
+        drift = float(np.quantile(-np.log(np.maximum(np.concatenate([s[1:] for s in calibration]), 1e-12)), 0.9))
+        h = max(float(_cusum(s[1:], drift).max()) for s in calibration) * 1.1 + 1e-6
+        source = "clean episodes"
     held_cusum = np.concatenate([_cusum(s[1:], drift) for s in held_out])
     minutes = len(clean) * dt / 60.0
-    out = {"fault_start_s": FAULT_START_S, "cusum_drift": drift, "cusum_threshold": h, "clean_minutes": minutes,
+    out = {"fault_start_s": FAULT_START_S, "cusum_drift": drift, "cusum_threshold": h, "cusum_source": source,
+           "clean_minutes": minutes,
            "cusum_false_alarms_per_min": float(np.sum(held_cusum > h)) / (len(held_cusum) * dt / 60.0),
-           "cusum_held_out_episodes": len(episodes_scores[1::2])}
+           "cusum_false_alarm_episodes": int(sum(bool((_cusum(s[1:], drift) > h).any()) for s in held_out)),
+           "cusum_held_out_episodes": len(held_out)}
     if threshold is not None:
         out["false_alarms_per_min"] = float(np.sum(clean < threshold)) / minutes
     for fault in FAULTS:
@@ -216,7 +222,9 @@ def print_bench_ood(r: dict, echo=print) -> None:
         fa = r.get("false_alarms_per_min")
         echo(f"faults from {r['fault_start_s']:g} s into an episode; clean running: "
              + (f"{fa:.2f} alarms/min at the threshold, " if fa is not None else "")
-             + f"{r['cusum_false_alarms_per_min']:.2f} alarms/min of the CUSUM (over {r['clean_minutes']:.1f} min)")
+             + f"{r['cusum_false_alarms_per_min']:.2f} alarms/min of the CUSUM ({r['cusum_source']} constants; "
+             f"{r['cusum_false_alarm_episodes']} of {r['cusum_held_out_episodes']} episodes alarmed, "
+             f"{r['clean_minutes']:.1f} min)")
         echo(f"{'fault':<20} {'AUROC':>6} {'first alarm':>12} {'flagged':>8} {'CUSUM alarm':>12}")
         fmt = lambda v, unit="s": "never" if v is None else f"{v:.2f} {unit}"  # noqa: E731
         for fault in FAULTS:

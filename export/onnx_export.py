@@ -27,7 +27,8 @@ from torch import nn
 
 from dmgdp_core.agent import select_candidate
 from dmgdp_core.checkpoint import agent_from_checkpoint, atomic_write
-from dmgdp_core.data import DatasetError, Normalizer, load_dataset
+from dmgdp_core.data import Normalizer, load_dataset
+from dmgdp_core.transitions import DatasetError
 from dmgdp_core.policies import DiffusionPolicy, OneStepPolicy
 from dmgdp_runtime.rollout import actuated_joint_names
 from dmgdp_runtime.scores import reference_scores

@@ -23,6 +23,10 @@ ellipsoid around it holds states the data never had (README, "Export"). The thre
 (`dmgdp.ood_threshold`) is the 1 % quantile of the final score over training pairs as served. On a
 stream's first step the runtime pairs the observation with itself: its step term is not meaningful.
 
+A per-step threshold misses a persistent shift that lowers every score a little (a sensor offset).
+Beside it each stream serves a windowed score, a CUSUM of -log(score) (`runtime.cusum_step`), whose
+drift and threshold (`dmgdp.ood_cusum`) are set here on stretches of the data's own episodes.
+
 The terms are a graph transform fitted on the raw observations, so they apply to a fresh export and
 to a model exported without them (`dmgdp calibrate-ood`).
 """
@@ -39,10 +43,11 @@ import onnxruntime as ort
 from onnx import helper, numpy_helper
 
 from dmgdp_runtime import contract as C
-from dmgdp_runtime.runtime import action_scale
+from dmgdp_runtime.runtime import action_scale, cusum_step
 
 NODE_PREFIX = "ood_calibration_"  # the transform's nodes: `dmgdp quantize` keeps them fp32
 PAIR_SCORE = "ood_calibration_pair_score"  # the graph's former ood_score (D, or 1), before the transform
+CUSUM_STRETCHES, CUSUM_STRETCH_STEPS = 8, 1000  # the data's episodes the windowed score is set on
 CENTRES = 4096  # M: the distance costs B x M x obs_dim multiply-adds per call (70 k for HalfCheetah)
 CALIBRATION_ROWS = 4096
 TAIL_AT_Q01 = 0.01
@@ -210,12 +215,56 @@ def served_scores(model_bytes: bytes, meta: dict[str, str], transitions, seed: i
     return np.concatenate([session.run([C.OOD_SCORE], f)[0] for f in feeds])
 
 
+def sequential_scores(model_bytes: bytes, meta: dict[str, str], transitions, stretches: int = CUSUM_STRETCHES,
+                      length: int = CUSUM_STRETCH_STEPS, seed: int = 2) -> list[np.ndarray]:
+    """The served score along `stretches` stretches of the data's episodes, step after step, each row
+    paired with the step before it as a stream pairs it: what the windowed score sees."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+    act_dim, k, n = int(meta[C.META_ACT_DIM]), int(meta[C.META_CANDIDATES]), int(meta[C.META_N_TIMESTEPS])
+    center, half = action_scale(json.loads(meta[C.META_ACTION_LOW]), json.loads(meta[C.META_ACTION_HIGH]))
+    rng = np.random.default_rng(seed)
+    ends = np.flatnonzero(~transitions.has_next)  # each episode's last transition
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    out = []
+    for start in rng.choice(starts, min(stretches, len(starts)), replace=False):
+        stop = min(ends[ends >= start][0], start + length)  # the last row of a stretch has no next pair
+        rows = np.arange(start, stop)
+        if len(rows) == 0:
+            continue
+        f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)  # noqa: E731
+        feed = {C.OBSERVATION: f32(transitions.next_observations[rows]),
+                C.NOISE: f32(rng.standard_normal((len(rows), k, n + 1, act_dim))),
+                C.PREV_OBSERVATION: f32(transitions.observations[rows]),
+                C.PREV_ACTION: f32(center + half * transitions.actions[rows])}
+        out.append(session.run([C.OOD_SCORE], feed)[0])
+    return out
+
+
+def cusum_constants(pair_scores: np.ndarray, stretches: list[np.ndarray]) -> dict[str, float]:
+    """The windowed score's drift (the data's -log score at its 90 % point, so that the sum grows only
+    on scores rarer than 10 % of the data's) and threshold (1.1 x the highest sum along the data's own
+    stretches: the data itself never alarms)."""
+    drift = float(np.quantile(-np.log(np.maximum(pair_scores, 1e-12)), 0.9))
+    highest = 0.0
+    for scores in stretches:
+        total = 0.0
+        for score in scores:
+            total = cusum_step(total, float(score), drift)
+            highest = max(highest, total)
+    return {"drift": drift, "threshold": 1.1 * highest + 1e-6}
+
+
 def calibrate(proto: onnx.ModelProto, meta: dict[str, str], transitions) -> dict[str, str]:
     """Calibrate a model's OOD score in place (graph) and return the metadata that says how: the fitted
-    tails, and the final score's quantiles as served with the default alarm threshold, its 1 % point."""
+    tails, the final score's quantiles as served with the default alarm threshold, its 1 % point, and
+    the windowed score's constants."""
     calibration = fit_calibration(proto.SerializeToString(), meta, transitions)
     add_calibration(proto.graph, calibration)
-    final = served_scores(proto.SerializeToString(), meta, transitions, seed=1)
+    model_bytes = proto.SerializeToString()
+    final = served_scores(model_bytes, meta, transitions, seed=1)
     quantiles = {f"q{p:02d}": float(np.quantile(final, p / 100)) for p in (1, 5, 50)}
+    cusum = cusum_constants(final, sequential_scores(model_bytes, meta, transitions))
     return {C.META_OOD_CALIBRATION: calibration.describe(), C.META_OOD_QUANTILES: json.dumps(quantiles),
-            C.META_OOD_THRESHOLD: str(quantiles["q01"])}
+            C.META_OOD_THRESHOLD: str(quantiles["q01"]), C.META_OOD_CUSUM: json.dumps(cusum)}

@@ -157,3 +157,38 @@ def test_stamp_bounds_writes_the_training_datas_bounds_into_an_older_model(
     assert json.loads(stamped[C.META_OBS_BOUNDS]) == json.loads(meta[C.META_OBS_BOUNDS])
     assert "dmgdp.checkpoint_path" not in stamped
     assert json.loads(out.splitlines()[-1])["low"] == json.loads(meta[C.META_OBS_BOUNDS])["low"]
+
+
+def test_the_windowed_score_is_set_on_the_data_and_served_per_stream(hopper_model, datasets_root, monkeypatch):
+    """The export's drift is the data's -log score at its 90 % point, its threshold above every sum along
+    the data's own stretches; the runtime sums each stream's scores with it, and a stream fed states
+    shifted off the data alarms where the data's own never do."""
+    from dmgdp_runtime.runtime import PolicyRuntime, PolicyStream, cusum_step
+
+    meta, t = _data(hopper_model, datasets_root, monkeypatch)
+    cusum = json.loads(meta[C.META_OOD_CUSUM])
+    assert cusum["drift"] > 0 and cusum["threshold"] > 0
+    runtime = PolicyRuntime(hopper_model, seed=0)
+    assert runtime.ood_cusum == (cusum["drift"], cusum["threshold"])
+    episode = np.flatnonzero(~t.has_next)[0] + 1  # the first episode's transitions
+    clean, shifted, total = PolicyStream(1), PolicyStream(1), 0.0
+    std = t.observations.std(axis=0)
+    for i in range(episode):
+        out = runtime.act_streams([clean], t.observations[i:i + 1])
+        total = cusum_step(total, float(out.ood_score[0]), cusum["drift"])
+        assert clean.cusum == pytest.approx(total)  # the stream's own sum, step by step
+        runtime.act_streams([shifted], t.observations[i:i + 1] + 1.5 * std)  # a sensor offset on every dimension
+    assert not runtime.persistent_ood(clean) and runtime.persistent_ood(shifted)
+    shifted.reset()
+    assert shifted.cusum == 0.0 and not runtime.persistent_ood(shifted)
+
+
+@pytest.mark.parametrize("value, message", [('{"drift": "x", "threshold": 3}', "unreadable"),
+                                            ('{"drift": 0.1, "threshold": 0}', "threshold > 0"),
+                                            ('{"drift": 0.1}', "unreadable")])
+def test_a_windowed_score_that_cannot_serve_is_refused(hopper_model, tmp_path, value, message):
+    from dmgdp_runtime.runtime import ModelError, PolicyRuntime
+    from tests.hostile_models import edited
+
+    with pytest.raises(ModelError, match=message):
+        PolicyRuntime(edited(onnx.load(str(hopper_model)), tmp_path / "cusum.onnx", **{C.META_OOD_CUSUM: value}))

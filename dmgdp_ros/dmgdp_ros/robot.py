@@ -390,6 +390,10 @@ class Robot:
             message = "waiting for observations"
         if threshold is not None and self.last_ood is not None and not self.last_ood >= threshold:  # NaN too
             level, message = DiagnosticStatus.WARN, f"out of distribution: OOD score {self.last_ood:.3g} < {threshold:.3g}"
+        cusum = node.runtime.ood_cusum
+        if node.runtime.persistent_ood(self.stream):  # the windowed score: low for long, if never low enough at once
+            level, message = DiagnosticStatus.WARN, (f"persistently out of distribution: windowed OOD score "
+                                                     f"{self.stream.cusum:.3g} > {cusum[1]:.3g}")
         if self.outside_bounds:
             level, message = DiagnosticStatus.WARN, f"observation outside the model's bounds ({p.out_of_bounds})"
         counters = self.counters + node.counters
@@ -414,7 +418,9 @@ class Robot:
                   "action_subscribers": str(self.action_pub.get_subscription_count()),
                   **({"info_subscribers": str(self.info_pub.get_subscription_count())} if self.info_pub else {}),
                   "ood_score": "" if self.last_ood is None else f"{self.last_ood:.6g}",
-                  "ood_threshold": "" if threshold is None else f"{threshold:.6g}"}
+                  "ood_threshold": "" if threshold is None else f"{threshold:.6g}",
+                  "ood_windowed": "" if cusum is None else f"{self.stream.cusum:.6g}",
+                  "ood_windowed_threshold": "" if cusum is None else f"{cusum[1]:.6g}"}
         if self.name:
             values["robot"] = self.name
         return level, message, values
