@@ -303,12 +303,13 @@ class PolicyRuntime:
             raise NonFiniteObservation(f"{name} holds NaN or Inf values")
         return batch
 
-    def validate_observation(self, observation) -> np.ndarray:
-        """The observation as float32 [obs_dim] or [B, obs_dim]; ObservationError when it cannot be served
-        (OutOfBoundsObservation outside the bounds with out_of_bounds="reject")."""
+    def validate_observation(self, observation) -> tuple[np.ndarray, bool]:
+        """(the observation as float32 [obs_dim] or [B, obs_dim], whether every row lies within the
+        bounds); ObservationError when it cannot be served (OutOfBoundsObservation outside the bounds
+        with out_of_bounds="reject")."""
         batch = self._as_batch("observation", observation, self.obs_dim)
-        self._bounded(batch)  # raises with out_of_bounds="reject"; `act` clips with "clip"
-        return batch[0] if np.ndim(observation) == 1 else batch
+        _, inside = self._bounded(batch)  # raises with out_of_bounds="reject"; `act` clips with "clip"
+        return (batch[0] if np.ndim(observation) == 1 else batch), bool(inside.all())
 
     def in_bounds(self, batch: np.ndarray) -> np.ndarray:
         """[B] bool: every dimension within the model's observation bounds (True without bounds)."""

@@ -176,6 +176,7 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
                     while "inference_p50_us" not in driver.diagnostics and time.monotonic() < deadline:
                         rclpy.spin_once(driver.node, timeout_sec=0.1)
                     result["node_inference_p50_us"] = float(driver.diagnostics.get("inference_p50_us", "nan"))
+                    result["node_handling_p50_us"] = float(driver.diagnostics.get("handling_p50_us", "nan"))
                     with tempfile.TemporaryDirectory() as folder:  # a reload of the same model, from a copy
                         copy = Path(folder) / "reload.onnx"
                         shutil.copyfile(model, copy)
@@ -208,7 +209,9 @@ def print_bench_ros(r: dict) -> None:
           "(rclpy's EventsExecutor)")
     print(f"  policy node  p50 {r['rtt_p50_us']:8.0f} us   p99 {r['rtt_p99_us']:8.0f} us   "
           f"({r['rtt_over_echo_p50']:.2f}x / {r['rtt_over_echo_p99']:.2f}x the echo)")
-    print(f"  of which inference in the node: p50 {r['node_inference_p50_us']:.0f} us (its diagnostics)")
+    print(f"  of which in the node (its diagnostics): inference p50 {r['node_inference_p50_us']:.0f} us, the rest "
+          f"of its callback (checks, limits, the publish; CPU time) p50 {r['node_handling_p50_us']:.0f} us; beyond the echo "
+          f"and the inference: {r['rtt_p50_us'] - r['echo_p50_us'] - r['node_inference_p50_us']:.0f} us")
     print(f"reload of the model while observations arrive at {r['reload_rate_hz']:.0f} Hz: answered in "
           f"{r['reload_s'] * 1e3:.0f} ms, longest gap between actions {r['reload_max_gap_ms']:.1f} ms "
           f"({r['reload_max_gap_periods']:.2f} periods; {r['no_reload_max_gap_ms']:.1f} ms in the second before)")

@@ -127,7 +127,11 @@ def start(ros, node_env, tmp_path):
         node = NodeProcess("policy_node", params(**parameters), tmp_path / f"node{len(started)}.log", env=node_env)
         probe = Probe(joint_state)
         started.append((node, probe))
-        probe.connect(node)
+        # a started node: also wait until its diagnostics count our action subscription (an action sent
+        # before the node matched it is lost on a loaded machine); not for a node left for a lifecycle
+        # manager (no robot yet) or on a sim clock nobody publishes (its diagnostics timer stands still)
+        served = parameters.get("autostart", True) not in (False, "false") and not parameters.get("use_sim_time")
+        probe.connect(node, served=served)
         return node, probe
 
     yield _start

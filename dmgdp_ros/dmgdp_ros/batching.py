@@ -58,7 +58,7 @@ class Batching:
             requests = [(r.latest, r.latest_stamp, r.latest_sequence) for r in robots]
         if not robots:
             return
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         try:
             out = runtime.act_streams([r.stream for r in robots], np.stack([obs for obs, _, _ in requests]))
         except Exception as exc:  # onnxruntime's own types, or anything else: the robots get the safe action
@@ -71,6 +71,8 @@ class Batching:
                                     throttle_duration_sec=WARN_EVERY_S)
             return
         inference_us = (time.perf_counter() - start) * 1e6
+        for robot in robots:
+            robot.inference_cpu_us = (time.thread_time() - start_cpu) * 1e6
         self.counters["batches"] += 1
         for i, (robot, (_, stamp, sequence)) in enumerate(zip(robots, requests)):
             robot.deliver(out.action[i], out.q_value[i], out.ood_score[i], inference_us, runtime, stamp, sequence)

@@ -43,12 +43,24 @@ class StaleStamp(MalformedObservation):
 NOT_ACTIVE = "not active: activate the node first"  # ~/enable's answer before activation
 
 
+def stamp_seconds(msg) -> float | None:
+    """A stamped input's header stamp in seconds; None for an unstamped one (no header, or a zero stamp)."""
+    stamp = getattr(getattr(msg, "header", None), "stamp", None)
+    if stamp is None or (stamp.sec == 0 and stamp.nanosec == 0):
+        return None
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
 class Robot:
     def __init__(self, node, name: str, seed: int):
         self.node, self.name, self.p = node, name, node.p
         self.stream = PolicyStream(seed)
         self.counters: Counter[str] = Counter()
         self.latency_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        # the node's own CPU time per answered observation beyond the inference's (checks, limits, the
+        # publish): CPU time, so that a loaded machine's preemptions do not count as the node's work
+        self.handling_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.inference_cpu_us = 0.0
         self.read = node.make_reader()
         self.assembler = node.make_assembler()
         self.entities: list = []
@@ -112,9 +124,12 @@ class Robot:
 
     # ------------------------------------------------------------------ observations
     def on_observation(self, msg) -> None:
+        start, answered = time.thread_time(), self.counters["processed"]
         self.counters["received"] += 1
         if self.node.runtime is not None:
             self.serve(lambda: self.read(msg), msg)
+        if self.counters["processed"] > answered:  # answered within this callback (event mode, one robot)
+            self.handling_us.append((time.thread_time() - start) * 1e6 - self.inference_cpu_us)
 
     def on_source(self, index: int, msg) -> None:
         """One of several observation_sources: the first one triggers an observation."""
@@ -157,9 +172,10 @@ class Robot:
     def serve(self, read, msg) -> None:
         """read() -> the observation's values; checked, recorded, and acted on in event mode."""
         runtime = self.node.runtime
-        self.count_gaps(msg)
+        stamp_s = stamp_seconds(msg)
+        self.count_gaps(stamp_s)
         try:
-            self.check_age(msg)
+            self.check_age(stamp_s)
             values = read()
             if self.node.goal_dim:
                 if self.goal is None:  # no goal yet in this episode: nothing to act on until one comes
@@ -167,11 +183,11 @@ class Robot:
                     self.waiting = (lambda v=values: v, msg)
                     return
                 values = np.concatenate([np.asarray(values, dtype=np.float64), self.goal])
-            observation = runtime.validate_observation(values)
+            observation, inside = runtime.validate_observation(values)
         except (MalformedObservation, ObservationError) as exc:
             self.drop(exc)
             return
-        self.outside_bounds = not runtime.in_bounds(np.atleast_2d(observation))[0]
+        self.outside_bounds = not inside
         if self.outside_bounds:  # out_of_bounds clip or allow: served, counted, flagged
             self.counters["served_out_of_bounds"] += 1
         now = time.monotonic()
@@ -192,14 +208,12 @@ class Robot:
         if self.p.mode == "event" and self.serving():
             self.node.request_inference(self)
 
-    def count_gaps(self, msg) -> None:
+    def count_gaps(self, t: float | None) -> None:
         """Observations lost before the node saw them (a KEEP_LAST queue overwritten, a sender's drop),
         estimated from the stamps of a stamped input: a gap of n periods counts n - 1. Unstamped inputs
         cannot tell; they are not counted."""
-        stamp = getattr(getattr(msg, "header", None), "stamp", None)
-        if stamp is None or (stamp.sec == 0 and stamp.nanosec == 0):
+        if t is None:
             return
-        t = stamp.sec + stamp.nanosec * 1e-9
         last, self.last_stamp_s = self.last_stamp_s, t
         if last is None or t <= last:
             return
@@ -209,15 +223,14 @@ class Robot:
         else:  # the input's own period, from the intervals without a gap
             self.stamp_period_s = dt if period is None else (1 - RATE_SMOOTHING) * period + RATE_SMOOTHING * dt
 
-    def check_age(self, msg) -> None:
+    def check_age(self, t: float | None) -> None:
         """A stamped input older than max_observation_age_s by the node's clock (or as far ahead) is stale;
         a zero stamp means unstamped (many drivers leave it so) and is not checked."""
-        stamp = getattr(getattr(msg, "header", None), "stamp", None)
-        if stamp is None or (stamp.sec == 0 and stamp.nanosec == 0):
+        if t is None:
             return
-        age_s = self.node.get_clock().now().nanoseconds * 1e-9 - (stamp.sec + stamp.nanosec * 1e-9)
+        age_s = self.node.get_clock().now().nanoseconds * 1e-9 - t
         if abs(age_s) > self.p.max_observation_age_s:
-            raise StaleStamp(f"stamp {stamp.sec}.{stamp.nanosec:09d} is {age_s:+.3f} s from the node's clock "
+            raise StaleStamp(f"stamp {t:.9f} is {age_s:+.3f} s from the node's clock "
                              f"(max_observation_age_s {self.p.max_observation_age_s})")
 
     def serving(self) -> bool:
@@ -405,7 +418,9 @@ class Robot:
         if self.stale:
             level, message = DiagnosticStatus.WARN, f"no observation for more than {p.observation_timeout_s} s"
         latency = np.percentile(self.latency_us, [50, 99]) if self.latency_us else (float("nan"),) * 2
+        handling = np.percentile(self.handling_us, 50) if self.handling_us else float("nan")
         values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
+                  "handling_p50_us": f"{handling:.1f}",
                   **{k: str(counters[k]) for k in ("received", "processed", "dropped_malformed", "dropped_nonfinite",
                                                     "dropped_out_of_bounds", "served_out_of_bounds",
                                                     "dropped_stale_source", "dropped_stale_stamp", "lost_observations", "safe_actions", "nonfinite_actions",
