@@ -75,15 +75,14 @@ class Agent(nn.Module):
         # graph. With a one-step student, the student's pairs (one pass each) are what D judges.
         student = self._student_pairs(batch, update_actor) if self.student is not None else None
         fake = fake_pair = None
-        if spec.use_discriminator and "discriminator" in cfg.frozen:
-            fake, fake_pair = student[1].clamp(-1, 1), student[2].clamp(-1, 1)
-        elif spec.use_discriminator:
-            if student is not None and cfg.student_disc:
+        if spec.use_discriminator:
+            if student is not None and (cfg.student_disc or "discriminator" in cfg.frozen):
                 fake, fake_pair = student[1].clamp(-1, 1), student[2].clamp(-1, 1)
             else:
                 with torch.set_grad_enabled(update_actor and cfg.actor_update == "chain" and student is None):
                     fake, fake_pair = self._sample_pairs(batch)
-            metrics.update(self._update_discriminator(batch, fake.detach(), fake_pair.detach()))
+            if "discriminator" not in cfg.frozen:
+                metrics.update(self._update_discriminator(batch, fake.detach(), fake_pair.detach()))
 
         if "critic" in cfg.frozen:
             q_data = self.critic.q1_value(batch.obs, batch.act).detach()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dmgdp_runtime.runtime import action_scale, draw_noise
+from dmgdp_runtime.runtime import draw_noise, env_units
 
 from .checkpoint import CheckpointError, agent_from_checkpoint
 from .config import SAMPLERS
@@ -23,14 +23,14 @@ class TorchPolicy:
     def __init__(self, agent, normalizer: Normalizer, action_low, action_high, candidates: int,
                  seed: int | None = None, device: str = "cpu"):
         self.agent, self.normalizer, self.candidates, self.device = agent, normalizer, candidates, device
-        self.center, self.half = action_scale(action_low, action_high)
+        self.action_low, self.action_high = action_low, action_high
         self.rng = np.random.default_rng(seed)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(self.normalizer.normalize(np.asarray(obs)[None]), device=self.device)
         noise = draw_noise(self.rng, 1, self.candidates, self.agent.served.noise_shape(1)[1:])
         a = self.agent.act(x, self.candidates, torch.as_tensor(noise, device=self.device))
-        return self.center + self.half * a[0].cpu().numpy().astype(np.float64)
+        return env_units(a[0].cpu().numpy(), self.action_low, self.action_high)
 
 
 def load_for_eval(path: str, sampler: str | None = None):

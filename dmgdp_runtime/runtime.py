@@ -51,6 +51,12 @@ def action_scale(action_low, action_high) -> tuple[np.ndarray, np.ndarray]:
     return (high + low) / 2.0, (high - low) / 2.0
 
 
+def env_units(actions, action_low, action_high) -> np.ndarray:
+    """Actions of the policy's box [-1, 1]^A in environment units (float64)."""
+    center, half = action_scale(action_low, action_high)
+    return center + half * np.asarray(actions, np.float64)
+
+
 @dataclass
 class PolicyOutput:
     action: np.ndarray  # [act_dim] (or [B, act_dim] for batched input), environment units

@@ -34,7 +34,7 @@ from dmgdp_runtime.rollout import actuated_joint_names
 from dmgdp_runtime.scores import reference_scores
 
 from dmgdp_runtime import contract as C
-from dmgdp_runtime.runtime import action_scale
+from dmgdp_runtime.runtime import action_scale, env_units
 from .ood_calibration import calibrate
 
 OPSET = 18
@@ -147,7 +147,7 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
                           f"{agent.config.algo!r}")
     g = GraphBuilder()
     obs_dim, act_dim = agent.obs_dim, agent.act_dim
-    n = served.n_timesteps if isinstance(served, DiffusionPolicy) else 0
+    n = served_steps(agent)
     k = candidates
     center, half = action_scale(action_low, action_high)
 
@@ -248,12 +248,6 @@ def _training_data(dataset: str):
         return None, str(exc).splitlines()[0]
 
 
-def center_half_units(actions: np.ndarray, action_low, action_high) -> np.ndarray:
-    """Actions of the actor's box [-1, 1] in environment units."""
-    center, half = action_scale(action_low, action_high)
-    return center + half * np.asarray(actions, np.float64)
-
-
 def observation_bounds(observations: np.ndarray, margin: float = C.OBS_BOUNDS_MARGIN) -> dict:
     """The data's per-dimension min and max, each pushed out by `margin` times the range (at least
     `margin` times 1e-3 for a constant dimension): a real state of the same robot stays far inside."""
@@ -315,7 +309,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, candidates: int |
         meta[C.META_OBSERVATION_PARTS] = json.dumps(info["observation_parts"])
     if data is not None:
         meta[C.META_OBS_BOUNDS] = json.dumps(observation_bounds(data.observations))
-        acts = center_half_units(data.actions, info["action_low"], info["action_high"])
+        acts = env_units(data.actions, info["action_low"], info["action_high"])
         meta[C.META_DATA_ACTION_RANGE] = json.dumps({"low": acts.min(axis=0).tolist(), "high": acts.max(axis=0).tolist()})
     if data is not None and calibrate_ood:
         meta.update(calibrate(model, meta, data))
