@@ -62,6 +62,7 @@ def hopper_model(datasets_root, tmp_path_factory) -> Path:
 ROS_FIXTURES = {"ros", "node_env", "start", "no_torch"}
 SLOW_FIXTURES = {"trained", "small_run", "hopper_model", "cheetah_model", "maze"}
 RAY_MODULES = {"test_sweep"}
+SLOW_MODULES = {"test_cli", "test_ogbench"}  # CLI runs: training, data generation, closed loops
 SLOW_TESTS = {"test_the_shipped_policy_never_reaches_its_own_bounds_in_10_closed_loop_episodes",
               "test_the_cli_refuses_a_model_with_another_sha256",
               "test_an_antmaze_model_trains_exports_and_runs_through_the_node_and_the_bridge",
@@ -76,7 +77,7 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.ros)
         if module in RAY_MODULES:
             item.add_marker(pytest.mark.ray)
-        if fixtures & SLOW_FIXTURES or module == "test_cli" or item.originalname in SLOW_TESTS:
+        if fixtures & SLOW_FIXTURES or module in SLOW_MODULES or item.originalname in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
 
 
