@@ -6,7 +6,7 @@ cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MINARI_DATASETS_PATH=${MINARI_DATASETS_PATH:-$PWD/../shared/datasets}
 d=.venv/bin/dmgdp
 onestep=models/halfcheetah-medium-dmgdp-onestep.onnx chain=models/halfcheetah-medium-dmgdp.onnx
-echo "# $(date -u +%FT%TZ) $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2) ($(nproc) cores);" \
+echo "# $(date -u +%FT%TZ) $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2) ($(nproc --all) cores);" \
      "flags: $(grep -o -w 'avx512_bf16\|amx_bf16\|avx512_vnni' /proc/cpuinfo | sort -u | tr '\n' ' ')"
 echo "# load: $(cut -d' ' -f1-3 /proc/loadavg)"
 echo "## bench inference (alternating rounds, one thread)"
