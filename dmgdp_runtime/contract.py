@@ -61,7 +61,7 @@ META_REF_SCORES = "dmgdp.ref_scores"  # JSON [random, expert] returns for the no
 # JSON {"q01": .., "q05": .., "q50": ..} of ood_score over the training pairs, fed as the runtime feeds them
 META_OOD_QUANTILES = "dmgdp.ood_quantiles"
 # JSON {"drift": d, "threshold": h}: the windowed score each stream serves beside the per-step one, a
-# CUSUM S_t = max(0, S_{t-1} - log(score_t) - d); S_t > h is a persistent shift (runtime.cusum_step)
+# CUSUM S_t = max(0, S_{t-1} - log(score_t) - d); S_t > h is a persistent shift (windowed.py)
 META_OOD_CUSUM = "dmgdp.ood_cusum"
 # JSON: how ood_score was calibrated (export/ood_calibration.py: the state distance's centres and both
 # tails); absent: ood_score is D itself, as models exported before the calibration serve it

@@ -23,6 +23,7 @@ import onnxruntime as ort
 from .goals import flatten
 
 from . import contract as C
+from .windowed import cusum_step
 
 
 class ModelError(ValueError):
@@ -436,11 +437,3 @@ class PolicyStream:
         """A new episode, or a stream that went stale: the next OOD pair and the windowed score start again."""
         self.prev = None
         self.cusum = 0.0
-
-
-def cusum_step(total: float, score: float, drift: float) -> float:
-    """One step of the windowed OOD score: S_t = max(0, S_{t-1} - log(score_t) - drift). It grows while
-    the per-step score stays below exp(-drift), so a persistent shift that no single step shows adds up.
-    A non-finite score counts as the lowest (score 0 is clamped at 1e-12)."""
-    score = score if np.isfinite(score) else 0.0
-    return max(0.0, total - float(np.log(max(score, 1e-12))) - drift)

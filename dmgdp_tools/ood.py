@@ -27,7 +27,8 @@ import json
 
 import numpy as np
 
-from dmgdp_runtime.runtime import PolicyRuntime, cusum_step
+from dmgdp_runtime.runtime import PolicyRuntime
+from dmgdp_runtime.windowed import cusum_constants, cusum_path
 
 from dmgdp_runtime.scores import auroc
 
@@ -159,15 +160,6 @@ def _faulted_roll_out(env, runtime, fault: str, seed: int, std: np.ndarray, dt: 
     return np.asarray(scores), start
 
 
-def _cusum(scores: np.ndarray, drift: float) -> np.ndarray:
-    """The windowed score along an episode, as a stream serves it (runtime.cusum_step)."""
-    out, total = np.empty(len(scores)), 0.0
-    for i, score in enumerate(scores):
-        total = cusum_step(total, float(score), drift)
-        out[i] = total
-    return out
-
-
 def fault_figures(runtime, env, episodes_scores: list[np.ndarray], seed: int, std: np.ndarray, rng) -> dict:
     """Per fault: AUROC against the clean steps, first alarm after the fault (s), share flagged; for the
     per-step threshold and for the CUSUM (drift: the clean -log score's 90 % point; threshold: above every
@@ -181,15 +173,16 @@ def fault_figures(runtime, env, episodes_scores: list[np.ndarray], seed: int, st
     else:  # a model exported without it: set on every other clean episode, counted on the others (on the
         # same one where there is only one: then its false-alarm figure is no measurement)
         calibration, held_out = episodes_scores[0::2], episodes_scores[1::2] or episodes_scores
-        drift = float(np.quantile(-np.log(np.maximum(np.concatenate([s[1:] for s in calibration]), 1e-12)), 0.9))
-        h = max(float(_cusum(s[1:], drift).max()) for s in calibration) * 1.1 + 1e-6
+        constants = cusum_constants(np.concatenate([s[1:] for s in calibration]), [s[1:] for s in calibration])
+        drift, h = constants["drift"], constants["threshold"]
         source = "clean episodes"
-    held_cusum = np.concatenate([_cusum(s[1:], drift) for s in held_out])
+    held_paths = [cusum_path(s[1:], drift) for s in held_out]
+    held_cusum = np.concatenate(held_paths)
     minutes = len(clean) * dt / 60.0
     out = {"fault_start_s": FAULT_START_S, "cusum_drift": drift, "cusum_threshold": h, "cusum_source": source,
            "clean_minutes": minutes,
            "cusum_false_alarms_per_min": float(np.sum(held_cusum > h)) / (len(held_cusum) * dt / 60.0),
-           "cusum_false_alarm_episodes": int(sum(bool((_cusum(s[1:], drift) > h).any()) for s in held_out)),
+           "cusum_false_alarm_episodes": int(sum(bool((path > h).any()) for path in held_paths)),
            "cusum_held_out_episodes": len(held_out)}
     if threshold is not None:
         out["false_alarms_per_min"] = float(np.sum(clean < threshold)) / minutes
@@ -201,7 +194,7 @@ def fault_figures(runtime, env, episodes_scores: list[np.ndarray], seed: int, st
             alarms = np.flatnonzero(after < threshold)
             out[f"first_alarm_s_{fault}"] = float(alarms[0] * dt) if len(alarms) else None
             out[f"flagged_{fault}"] = float(np.mean(after < threshold)) if len(after) else None
-        sums = _cusum(scores[1:], drift)[max(start - 1, 0):]
+        sums = cusum_path(scores[1:], drift)[max(start - 1, 0):]
         hits = np.flatnonzero(sums > h)
         out[f"cusum_first_alarm_s_{fault}"] = float(hits[0] * dt) if len(hits) else None
     return out

@@ -24,7 +24,7 @@ ellipsoid around it holds states the data never had (README, "Export"). The thre
 stream's first step the runtime pairs the observation with itself: its step term is not meaningful.
 
 A per-step threshold misses a persistent shift that lowers every score a little (a sensor offset).
-Beside it each stream serves a windowed score, a CUSUM of -log(score) (`runtime.cusum_step`), whose
+Beside it each stream serves a windowed score, a CUSUM of -log(score) (`dmgdp_runtime/windowed.py`), whose
 drift and threshold (`dmgdp.ood_cusum`) are set here on stretches of the data's own episodes.
 
 The terms are a graph transform fitted on the raw observations, so they apply to a fresh export and
@@ -43,7 +43,8 @@ import onnxruntime as ort
 from onnx import helper, numpy_helper
 
 from dmgdp_runtime import contract as C
-from dmgdp_runtime.runtime import action_scale, cusum_step
+from dmgdp_runtime.runtime import action_scale
+from dmgdp_runtime.windowed import cusum_constants
 
 NODE_PREFIX = "ood_calibration_"  # the transform's nodes: `dmgdp quantize` keeps them fp32
 PAIR_SCORE = "ood_calibration_pair_score"  # the graph's former ood_score (D, or 1), before the transform
@@ -186,12 +187,21 @@ def add_calibration(graph: onnx.GraphProto, calibration: OodCalibration) -> None
     node("Min", *tails, out=C.OOD_SCORE)
 
 
+def _feed(meta: dict[str, str], transitions, rows: np.ndarray, rng: np.random.Generator) -> dict:
+    """Graph inputs for the data's transitions `rows`: each row the state after it, paired with the
+    state and the action before it as the runtime pairs a stream's, and fresh noise."""
+    act_dim, k, n = int(meta[C.META_ACT_DIM]), int(meta[C.META_CANDIDATES]), int(meta[C.META_N_TIMESTEPS])
+    center, half = action_scale(json.loads(meta[C.META_ACTION_LOW]), json.loads(meta[C.META_ACTION_HIGH]))
+    f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)  # noqa: E731
+    return {C.OBSERVATION: f32(transitions.next_observations[rows]),
+            C.NOISE: f32(rng.standard_normal((len(rows), k, n + 1, act_dim))),
+            C.PREV_OBSERVATION: f32(transitions.observations[rows]),
+            C.PREV_ACTION: f32(center + half * transitions.actions[rows])}
+
+
 def served_feeds(meta: dict[str, str], transitions, batches: int, rows: int, seed: int) -> list[dict]:
     """Graph inputs from the training data: each row a data state with the pair before it, and fresh noise,
     as the runtime feeds a stream. At most as many rows as the data has pairs."""
-    act_dim = int(meta[C.META_ACT_DIM])
-    k, n = int(meta[C.META_CANDIDATES]), int(meta[C.META_N_TIMESTEPS])
-    center, half = action_scale(json.loads(meta[C.META_ACTION_LOW]), json.loads(meta[C.META_ACTION_HIGH]))
     rng = np.random.default_rng(seed)
     pairs = np.flatnonzero(transitions.has_next)
     if len(pairs) == 0:
@@ -199,18 +209,18 @@ def served_feeds(meta: dict[str, str], transitions, batches: int, rows: int, see
     batches = min(batches, len(pairs))
     rows = min(rows, len(pairs) // batches)
     idx = rng.choice(pairs, batches * rows, replace=False).reshape(batches, rows)
-    f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)  # noqa: E731
-    return [{C.OBSERVATION: f32(transitions.next_observations[i]),
-             C.NOISE: f32(rng.standard_normal((rows, k, n + 1, act_dim))),
-             C.PREV_OBSERVATION: f32(transitions.observations[i]),
-             C.PREV_ACTION: f32(center + half * transitions.actions[i])} for i in idx]
+    return [_feed(meta, transitions, i, rng) for i in idx]
+
+
+def _session(model_bytes: bytes) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    return ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
 
 
 def served_scores(model_bytes: bytes, meta: dict[str, str], transitions, seed: int = 0) -> np.ndarray:
     """The model's ood_score over CALIBRATION_ROWS training pairs fed as the runtime feeds them."""
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+    session = _session(model_bytes)
     feeds = served_feeds(meta, transitions, batches=CALIBRATION_ROWS // 256, rows=256, seed=seed)
     return np.concatenate([session.run([C.OOD_SCORE], f)[0] for f in feeds])
 
@@ -219,41 +229,16 @@ def sequential_scores(model_bytes: bytes, meta: dict[str, str], transitions, str
                       length: int = CUSUM_STRETCH_STEPS, seed: int = 2) -> list[np.ndarray]:
     """The served score along `stretches` stretches of the data's episodes, step after step, each row
     paired with the step before it as a stream pairs it: what the windowed score sees."""
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    session = ort.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
-    act_dim, k, n = int(meta[C.META_ACT_DIM]), int(meta[C.META_CANDIDATES]), int(meta[C.META_N_TIMESTEPS])
-    center, half = action_scale(json.loads(meta[C.META_ACTION_LOW]), json.loads(meta[C.META_ACTION_HIGH]))
+    session = _session(model_bytes)
     rng = np.random.default_rng(seed)
     ends = np.flatnonzero(~transitions.has_next)  # each episode's last transition
     starts = np.concatenate([[0], ends[:-1] + 1])
     out = []
     for start in rng.choice(starts, min(stretches, len(starts)), replace=False):
         stop = min(ends[ends >= start][0], start + length)  # the last row of a stretch has no next pair
-        rows = np.arange(start, stop)
-        if len(rows) == 0:
-            continue
-        f32 = lambda x: np.ascontiguousarray(x, dtype=np.float32)  # noqa: E731
-        feed = {C.OBSERVATION: f32(transitions.next_observations[rows]),
-                C.NOISE: f32(rng.standard_normal((len(rows), k, n + 1, act_dim))),
-                C.PREV_OBSERVATION: f32(transitions.observations[rows]),
-                C.PREV_ACTION: f32(center + half * transitions.actions[rows])}
-        out.append(session.run([C.OOD_SCORE], feed)[0])
+        if stop > start:
+            out.append(session.run([C.OOD_SCORE], _feed(meta, transitions, np.arange(start, stop), rng))[0])
     return out
-
-
-def cusum_constants(pair_scores: np.ndarray, stretches: list[np.ndarray]) -> dict[str, float]:
-    """The windowed score's drift (the data's -log score at its 90 % point, so that the sum grows only
-    on scores rarer than 10 % of the data's) and threshold (1.1 x the highest sum along the data's own
-    stretches: the data itself never alarms)."""
-    drift = float(np.quantile(-np.log(np.maximum(pair_scores, 1e-12)), 0.9))
-    highest = 0.0
-    for scores in stretches:
-        total = 0.0
-        for score in scores:
-            total = cusum_step(total, float(score), drift)
-            highest = max(highest, total)
-    return {"drift": drift, "threshold": 1.1 * highest + 1e-6}
 
 
 def calibrate(proto: onnx.ModelProto, meta: dict[str, str], transitions) -> dict[str, str]:

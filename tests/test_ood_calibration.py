@@ -163,7 +163,8 @@ def test_the_windowed_score_is_set_on_the_data_and_served_per_stream(hopper_mode
     """The export's drift is the data's -log score at its 90 % point, its threshold above every sum along
     the data's own stretches; the runtime sums each stream's scores with it, and a stream fed states
     shifted off the data alarms where the data's own never do."""
-    from dmgdp_runtime.runtime import PolicyRuntime, PolicyStream, cusum_step
+    from dmgdp_runtime.runtime import PolicyRuntime, PolicyStream
+    from dmgdp_runtime.windowed import cusum_step
 
     meta, t = _data(hopper_model, datasets_root, monkeypatch)
     cusum = json.loads(meta[C.META_OOD_CUSUM])
