@@ -36,16 +36,35 @@ def is_ogbench_dataset(name: str) -> bool:
     return name.startswith(PREFIX)
 
 
-def split_name(name: str) -> tuple[str, str]:
-    """`ogbench:cube-single-play-singletask-task1-v0` -> (play data `cube-single-play-v0`,
-    environment `cube-single-singletask-task1-v0`), as OGBench's make_env_and_datasets splits it."""
+SINGLETASK = re.compile(r"(?P<env>[a-z0-9-]+?)-(?P<kind>play|noisy)-singletask(?:-task(?P<task>\d+))?-(?P<v>v\d+)")
+
+
+def _parse(name: str) -> re.Match:
     bare = name[len(PREFIX):] if is_ogbench_dataset(name) else name
-    match = re.fullmatch(r"(?P<env>[a-z0-9-]+?)-(?P<kind>play|noisy)-singletask(?P<task>-task\d)?-(?P<v>v\d+)", bare)
+    match = SINGLETASK.fullmatch(bare)
     if match is None:
         raise DatasetError(f"dataset {name!r}: expected an OGBench singletask name such as "
                            f"{PREFIX}cube-single-play-singletask-task1-v0")
-    env, kind, task, version = match["env"], match["kind"], match["task"] or "", match["v"]
-    return f"{env}-{kind}-{version}", f"{env}-singletask{task}-{version}"
+    return match
+
+
+def split_name(name: str) -> tuple[str, str]:
+    """`ogbench:cube-single-play-singletask-task1-v0` -> (play data `cube-single-play-v0`,
+    environment `cube-single-singletask-task1-v0`), as OGBench's make_env_and_datasets splits it."""
+    match = _parse(name)
+    env, kind, task, version = match["env"], match["kind"], match["task"], match["v"]
+    return f"{env}-{kind}-{version}", f"{env}-singletask{f'-task{task}' if task else ''}-{version}"
+
+
+def task_of(name: str) -> tuple[str, int] | None:
+    """`ogbench:cube-single-play-singletask-task2-v0` -> (`cube-single-play-v0`, 2): the play data
+    and the task number, the unit OGBench's tables average over; None for any other dataset name
+    (or a singletask name without its task number, OGBench's default task)."""
+    try:
+        match = _parse(name) if is_ogbench_dataset(name) else None
+    except DatasetError:
+        return None
+    return (split_name(name)[0], int(match["task"])) if match and match["task"] else None
 
 
 def data_path(play_name: str, root: Path | None = None) -> Path:

@@ -15,20 +15,22 @@ from pathlib import Path
 
 import numpy as np
 
+from dmgdp_core.ogbench_data import task_of
 from dmgdp_core.plots import pyplot
 from dmgdp_runtime.scores import sample_std
 from .sweep import SESSIONS
 
 
-def _read_eval(run: Path) -> list[tuple[int, float, float | None]]:
-    """(step, normalised score, success rate or None) per evaluation of a run."""
+def _read_eval(run: Path) -> list[tuple[int, float | None, float | None]]:
+    """(step, normalised score or None, success rate or None) per evaluation of a run: a goal task
+    without D4RL reference returns (OGBench) has a success rate and no normalised score."""
     path = run / "eval.csv"
     if not path.exists():
         return []
     with open(path, newline="") as f:
-        return [(int(r["step"]), float(r["eval/normalized_score"]),
+        return [(int(r["step"]), float(r["eval/normalized_score"]) if r.get("eval/normalized_score") else None,
                  float(r["eval/success_rate"]) if r.get("eval/success_rate") else None)
-                for r in csv.DictReader(f) if r.get("eval/normalized_score")]
+                for r in csv.DictReader(f) if r.get("eval/normalized_score") or r.get("eval/success_rate")]
 
 
 def collect_runs(sweep_dir: str | Path) -> list[dict]:
@@ -40,7 +42,7 @@ def collect_runs(sweep_dir: str | Path) -> list[dict]:
             continue
         config = json.loads(config_path.read_text())
         evals = _read_eval(run)
-        curve = [(step, score) for step, score, _ in evals]
+        curve = [(step, score) for step, score, _ in evals if score is not None]
         success_curve = [(step, rate) for step, _, rate in evals if rate is not None]
         finished = bool(evals) and evals[-1][0] >= config["steps"]
         label = run.name.split("__")[1]  # the trial's algo, or its variant's name (sweep.trial_name)
@@ -72,25 +74,33 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
     success: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     missing = []
     for run in runs:
-        if run["final"] is None:
+        if run["final"] is None and run["final_success"] is None:
             missing.append(run["name"])
             continue
-        table[run["dataset"]][column_name(run, swept)].append(run["final"])
+        if run["final"] is not None:
+            table[run["dataset"]][column_name(run, swept)].append(run["final"])
         if run["final_success"] is not None:  # goal-reaching tasks
             success[run["dataset"]][column_name(run, swept)].append(run["final_success"])
-    columns = sorted({c for row in table.values() for c in row})
-    md_rows, csv_rows = _table_rows(table, columns, "{:.1f}")
-    lines = [f"# {title or sweep.get('name', sweep_dir.name)}", "", preamble, _setup_line(sweep, runs), "",
-             "Final D4RL-normalised score, mean ± sample std (ddof 1) over the n seeds of each cell; best per row in bold.", "",
-             "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *md_rows, ""]
+    columns = sorted({c for t in (table, success) for row in t.values() for c in row})
+    lines = [f"# {title or sweep.get('name', sweep_dir.name)}", "", preamble, _setup_line(sweep, runs), ""]
+    cells: dict[tuple[str, str], dict] = {}
+    if table:
+        md_rows, csv_rows = _table_rows(table, columns, "{:.1f}")
+        lines += ["Final D4RL-normalised score, mean ± sample std (ddof 1) over the n seeds of each cell; best per row in bold.", "",
+                  "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *md_rows, ""]
+        cells.update({(r["dataset"], r["column"]): r for r in csv_rows})
     if success:
-        rows, _ = _table_rows(success, columns, "{:.0%}")
-        lines += ["Final success rate (the goal reached within the episode), mean ± sample std (ddof 1) over n seeds.", "",
-                  "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *rows, ""]
+        averaged = _task_averages(runs, swept)
+        md_rows, csv_rows = _table_rows({**success, **averaged}, columns, "{:.0%}")
+        lines += ["Final success rate (the goal reached within the episode), mean ± sample std (ddof 1) over n seeds"
+                  + ("; a row \"(tasks ... averaged)\" is the mean over those tasks of each seed that ran them all,"
+                     " the form of OGBench's published tables" if averaged else "") + ".", "",
+                  "| dataset | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|", *md_rows, ""]
         for row in csv_rows:
-            rates = success.get(row["dataset"], {}).get(row["column"])
-            row.update(success_mean=f"{np.mean(rates):.3f}" if rates else "",
-                       success_std=f"{sample_std(rates):.3f}" if rates else "")
+            cell = cells.setdefault((row["dataset"], row["column"]),
+                                    {"dataset": row["dataset"], "column": row["column"], "mean": "", "std": "",
+                                     "seeds": row["seeds"]})
+            cell.update(success_mean=row["mean"], success_std=row["std"])
     if missing:
         lines += [f"Not finished (left out): {', '.join(missing)}", ""]
     lines += _sessions_section(sweep_dir)
@@ -104,8 +114,8 @@ def write_report(sweep_dir: str | Path, title: str | None = None, preamble: str 
         writer = csv.DictWriter(f, fieldnames=["dataset", "column", "mean", "std", "seeds"]
                                 + (["success_mean", "success_std"] if success else []))
         writer.writeheader()
-        writer.writerows(csv_rows)
-    return {"report": str(out / "report.md"), "rows": len(md_rows), "columns": columns,
+        writer.writerows(cells.values())
+    return {"report": str(out / "report.md"), "rows": len({dataset for dataset, _ in cells}), "columns": columns,
             "plots": [str(p) for p in plots], "unfinished": missing}
 
 
@@ -127,6 +137,30 @@ def _table_rows(table: dict[str, dict[str, list[float]]], columns: list[str],
                              "std": f"{sample_std(values):.3f}", "seeds": len(values)})
         md_rows.append(f"| {dataset} | " + " | ".join(cells) + " |")
     return md_rows, csv_rows
+
+
+def _task_averages(runs: list[dict], swept: set[str]) -> dict[str, dict[str, list[float]]]:
+    """OGBench's published form: per environment and column, each seed's success averaged over the
+    singletask variants (tasks 1-5) it finished, for the seeds that finished every task of the sweep."""
+    finals: dict[tuple[str, str], dict[int, dict[int, float]]] = defaultdict(lambda: defaultdict(dict))
+    tasks: dict[str, set[int]] = defaultdict(set)
+    for run in runs:
+        parts = task_of(run["dataset"])
+        if parts is None:
+            continue
+        env, task = parts
+        tasks[env].add(task)
+        if run["final_success"] is not None:
+            finals[(env, column_name(run, swept))][run["seed"]][task] = run["final_success"]
+    averaged: dict[str, dict[str, list[float]]] = defaultdict(dict)
+    for (env, column), by_seed in finals.items():
+        if len(tasks[env]) < 2:
+            continue
+        per_seed = [np.mean(list(done.values())) for _, done in sorted(by_seed.items()) if set(done) == tasks[env]]
+        if per_seed:
+            label = f"{env} (tasks {', '.join(map(str, sorted(tasks[env])))} averaged)"
+            averaged[label][column] = per_seed
+    return averaged
 
 
 def _setup_line(sweep: dict, runs: list[dict]) -> str:
@@ -161,14 +195,21 @@ def _duration(seconds: float) -> str:
     return f"{minutes // 60} h {minutes % 60:02d} min {secs:02d} s" if minutes >= 60 else f"{minutes} min {secs:02d} s"
 
 
+def _file_part(dataset: str) -> str:
+    """A dataset's name as part of a file name: d4rlgen/halfcheetah/medium-v0, ogbench:cube-...-v0."""
+    return dataset.replace("/", "_").replace(":", "_")
+
+
 def _plot_curves(out: Path, runs: list[dict], swept: set[str]) -> list[Path]:
     plt = pyplot()
 
     paths = []
     for dataset in sorted({r["dataset"] for r in runs}):
         mine = [r for r in runs if r["dataset"] == dataset]
-        kinds = [("curve", "normalised score")] + ([("success_curve", "success rate")]
-                                                    if any(r["success_curve"] for r in mine) else [])
+        kinds = [(key, label) for key, label in (("curve", "normalised score"), ("success_curve", "success rate"))
+                 if any(r[key] for r in mine)]
+        if not kinds:
+            continue
         fig, axes = plt.subplots(1, len(kinds), figsize=(8 * len(kinds), 4), squeeze=False)
         for ax, (key, ylabel) in zip(axes[0], kinds):
             groups: dict[str, list[list[tuple[int, float]]]] = defaultdict(list)
@@ -184,7 +225,7 @@ def _plot_curves(out: Path, runs: list[dict], swept: set[str]) -> list[Path]:
             ax.set(xlabel="gradient steps", ylabel=ylabel, title=dataset)
             ax.grid(alpha=0.3)
         axes[0][-1].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # beside the axes
-        path = out / f"curves_{dataset.replace('/', '_')}.png"
+        path = out / f"curves_{_file_part(dataset)}.png"
         fig.tight_layout()
         fig.savefig(path, dpi=120, bbox_inches="tight")
         plt.close(fig)
@@ -265,7 +306,7 @@ def _plot_diagnostics(out: Path, sweep_dir: Path, runs: list[dict], swept: set[s
         fig.legend(handles=handles, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8)
         fig.suptitle(f"diagnostics, {dataset} (one line per run)", fontsize=10)
         fig.tight_layout()
-        path = out / f"diagnostics_{dataset.replace('/', '_')}.png"
+        path = out / f"diagnostics_{_file_part(dataset)}.png"
         fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
         paths.append(path)

@@ -1,5 +1,6 @@
 """Sweeps on Ray Tune: config checks, and a tiny sweep run end to end, killed, resumed and reported."""
 
+import csv
 import fcntl
 import json
 import os
@@ -178,4 +179,39 @@ def test_the_report_gives_the_success_rate_of_goal_reaching_runs(tmp_path):
     assert rows[0] == "dataset,column,mean,std,seeds,success_mean,success_std" and rows[2].endswith(",0.700,0.141")
     assert report["columns"] == ["bc", "dql"]
     curves = tmp_path / "out" / "curves_pointmaze_umaze-v0.png"  # score and success rate side by side
+    assert str(curves) in report["plots"] and curves.stat().st_size > 0
+
+
+def test_the_report_tables_success_only_runs_and_averages_ogbench_tasks_per_seed(tmp_path):
+    """OGBench runs have a success rate and no normalised score: they are tabled, not dropped, and each
+    environment gets the published form, the per-seed mean over tasks (seeds missing a task left out)."""
+    from dmgdp_tools.report import write_report
+
+    sweep = tmp_path / "sweep"
+    finals = {("dmgdp-onestep", 1, 1): 0.4, ("dmgdp-onestep", 1, 2): 0.8, ("dmgdp-onestep", 2, 1): 0.2,
+              ("dmgdp-onestep", 2, 2): 0.4, ("dmgdp-onestep", 3, 1): 1.0, ("bc", 1, 1): 0.1, ("bc", 1, 2): 0.3}
+    for (label, seed, task), rate in finals.items():
+        dataset = f"ogbench:cube-single-play-singletask-task{task}-v0"
+        run = sweep / "runs" / f"{dataset.replace(':', '_')}__{label}__seed{seed}"
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"dataset": dataset, "algo": label.split("-")[0], "seed": seed,
+                                                     "lam": 1.0, "steps": 100, "eval_episodes": 20, "candidates": 1}))
+        (run / "eval.csv").write_text(f"step,eval/return_mean,eval/return_std,eval/success_rate\n50,-200,0,0\n100,-50,3,{rate}\n")
+    unfinished = sweep / "runs" / "ogbench_cube-single-play-singletask-task2-v0__dmgdp-onestep__seed3"
+    unfinished.mkdir()
+    (unfinished / "config.json").write_text(json.dumps({"dataset": "ogbench:cube-single-play-singletask-task2-v0",
+                                                        "algo": "dmgdp", "seed": 3, "lam": 1.0, "steps": 100,
+                                                        "eval_episodes": 20, "candidates": 1}))
+    (unfinished / "eval.csv").write_text("step,eval/return_mean,eval/return_std,eval/success_rate\n50,-200,0,0.9\n")
+    report = write_report(sweep, out_dir=tmp_path / "out")
+    table = (tmp_path / "out" / "report.md").read_text()
+    assert "D4RL-normalised" not in table and report["columns"] == ["bc", "dmgdp-onestep"]
+    assert "| ogbench:cube-single-play-singletask-task1-v0 | 10% ± 0% (n = 1) | **53% ± 42% (n = 3)** |" in table
+    # seed 3 never finished task 2, so the average is over seeds 1 and 2: (0.6, 0.3)
+    assert "| cube-single-play-v0 (tasks 1, 2 averaged) | 20% ± 0% (n = 1) | **45% ± 21% (n = 2)** |" in table
+    assert "Not finished (left out): ogbench_cube-single-play-singletask-task2-v0__dmgdp-onestep__seed3" in table
+    rows = list(csv.DictReader(open(tmp_path / "out" / "report.csv")))
+    averaged = [r for r in rows if r["dataset"].startswith("cube-single-play-v0") and r["column"] == "dmgdp-onestep"]
+    assert len(averaged) == 1 and (averaged[0]["mean"], averaged[0]["success_mean"], averaged[0]["seeds"]) == ("", "0.450", "2")
+    curves = tmp_path / "out" / "curves_ogbench_cube-single-play-singletask-task1-v0.png"
     assert str(curves) in report["plots"] and curves.stat().st_size > 0
