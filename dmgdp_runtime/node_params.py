@@ -14,6 +14,7 @@ from typing import Any
 from .runtime import OUT_OF_BOUNDS
 
 MODES = ("event", "timer")
+EXECUTORS = ("events", "single_threaded")
 ACTION_TYPES = ("float64_multi_array", "joint_trajectory")
 OBSERVATION_TYPES = ("float64_multi_array", "joint_state")
 SAFE_ACTIONS = ("zero", "hold_last", "hold_measured")
@@ -120,11 +121,14 @@ class PolicyNodeParameters:
         'onnxruntime intra-op threads, 1..the CPU count'))
     diagnostics_period_s: float = field(default=1.0, metadata=_doc(
         'period of /diagnostics, > 0'))
+    executor: str = field(default='events', metadata=_doc(
+        "events: rclpy's EventsExecutor (C++ dispatch, the least time per message: docs/node.md); "
+        "single_threaded: rclpy's SingleThreadedExecutor"))
 
     def check(self) -> "PolicyNodeParameters":
         """Each value within its choices and range, and the combinations that cannot serve refused;
         a ValueError names the parameter and the value."""
-        for name, choices in (("mode", MODES), ("action_type", ACTION_TYPES), ("on_timeout", SAFE_ACTIONS),
+        for name, choices in (("mode", MODES), ("executor", EXECUTORS), ("action_type", ACTION_TYPES), ("on_timeout", SAFE_ACTIONS),
                               ("out_of_bounds", OUT_OF_BOUNDS), ("observation_type", OBSERVATION_TYPES),
                               ("observation_qos", OBSERVATION_QOS), ("action_qos", ACTION_QOS)):
             if getattr(self, name) not in choices:

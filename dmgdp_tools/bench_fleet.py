@@ -26,7 +26,7 @@ from std_msgs.msg import Float64MultiArray
 from dmgdp_runtime.runtime import PolicyRuntime
 
 from dmgdp_runtime.dds import peer_connected, spin_until
-from dmgdp_runtime.node_params import ros_args
+from dmgdp_runtime.node_params import PolicyNodeParameters, ros_args
 from dmgdp_runtime.processes import loopback_ros_env, stop_process
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -122,7 +122,8 @@ def _highest_rate(fleet: _Fleet, rate_hz: float, holds: bool, seconds: float) ->
     return 0.0
 
 
-def bench_fleet(model: str | Path, robots: int, rate_hz: float, seconds: float = 5.0, fleet_threads: int = 1) -> dict:
+def bench_fleet(model: str | Path, robots: int, rate_hz: float, seconds: float = 5.0, fleet_threads: int = 1,
+                executor: str | None = None) -> dict:
     """The fleet node runs onnxruntime on `fleet_threads` intra-op threads (its batches are where a second
     core helps); each single-robot node on one, as N of them already share the cores."""
     env = loopback_ros_env()
@@ -130,14 +131,15 @@ def bench_fleet(model: str | Path, robots: int, rate_hz: float, seconds: float =
     names = [f"r{i}" for i in range(robots)]
     observation = PolicyRuntime(model).reference_observation().astype(np.float64)
     node = [str(Path(sys.executable).parent / "policy_node")]
+    executor = executor or PolicyNodeParameters.default("executor")
     setups = {"fleet": [node + ros_args(model_path=str(model), observation_timeout_s=3600.0, robots=names,
-                                        threads=fleet_threads)],
-              "single": [node + ros_args(model_path=str(model), observation_timeout_s=3600.0) + ["-r", f"__ns:=/{n}"]
-                         for n in names]}
+                                        threads=fleet_threads, executor=executor)],
+              "single": [node + ros_args(model_path=str(model), observation_timeout_s=3600.0, executor=executor)
+                         + ["-r", f"__ns:=/{n}"] for n in names]}
     rclpy.init()
     fleet = _Fleet(names, observation)
     result = {"model": str(model), "robots": robots, "rate_hz": rate_hz, "seconds": seconds,
-              "fleet_threads": fleet_threads}
+              "fleet_threads": fleet_threads, "executor": executor}
     try:
         for setup, commands in setups.items():
             procs = [subprocess.Popen(c, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -160,7 +162,7 @@ def print_bench_fleet(r: dict) -> None:
     import json
 
     print(f"{r['robots']} robots at {r['rate_hz']:g} Hz each ({r['seconds']:g} s, ticks staggered), "
-          f"one fleet node ({r['fleet_threads']} onnxruntime thread(s)) vs one node per robot:")
+          f"one fleet node ({r['fleet_threads']} onnxruntime thread(s)) vs one node per robot, executor {r['executor']}:")
     for setup in ("fleet", "single"):
         print(f"  {setup:6}  round trip p50 {r[f'{setup}_rtt_p50_us']:7.0f} us  p99 {r[f'{setup}_rtt_p99_us']:7.0f} us  "
               f"late {100 * r[f'{setup}_late_fraction']:6.2f} %  {r[f'{setup}_actions_per_s']:6.0f} actions/s  "

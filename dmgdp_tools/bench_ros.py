@@ -26,7 +26,7 @@ from std_msgs.msg import Float64MultiArray
 from dmgdp_runtime.runtime import PolicyRuntime
 
 from dmgdp_runtime.dds import wait_for_peer
-from dmgdp_runtime.node_params import ros_args
+from dmgdp_runtime.node_params import EXECUTORS, PolicyNodeParameters, ros_args
 from dmgdp_runtime.processes import loopback_ros_env, stop_process
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -155,18 +155,25 @@ def _percentiles(x: np.ndarray) -> tuple[float, float]:
     return float(p50), float(p99)
 
 
-def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, timer_cycles: int = 10_000) -> dict:
+def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, timer_cycles: int = 10_000,
+              executor: str | None = None) -> dict:
+    """`executor` (default: the node's) serves the reload and timer measurements; the round trip is
+    measured under every executor the node offers, in this one run."""
+    executor = executor or PolicyNodeParameters.default("executor")
     env = loopback_ros_env()
     os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     bin_dir = Path(sys.executable).parent
     observation = PolicyRuntime(model).reference_observation().astype(np.float64)  # inside the model's bounds
-    node_cmd = [str(bin_dir / "policy_node"), *ros_args(model_path=str(model))]
+    node = str(bin_dir / "policy_node")
+    others = [(f"rtt_{name}", [node, *ros_args(model_path=str(model), executor=name)])
+              for name in EXECUTORS if name != executor]
     rclpy.init()
     driver = _Driver()
-    result = {"model": str(model), "requests": count}
+    result = {"model": str(model), "requests": count, "executor": executor}
     try:
         echo = [sys.executable, "-m", "dmgdp_tools.bench_ros", "echo"]
-        for name, command in (("echo", echo), ("echo_events", echo + ["events"]), ("rtt", node_cmd)):
+        for name, command in (("echo", echo), ("echo_events", echo + ["events"]),
+                              ("rtt", [node, *ros_args(model_path=str(model), executor=executor)]), *others):
             proc = _start(command, env)
             try:
                 driver.wait_for_peer()
@@ -184,8 +191,8 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
             finally:
                 stop_process(proc)
             driver.arrivals.clear()
-        proc = _start([str(bin_dir / "policy_node"), *ros_args(model_path=str(model), mode="timer", rate_hz=timer_hz,
-                                                               observation_timeout_s=3600.0)], env)
+        proc = _start([node, *ros_args(model_path=str(model), mode="timer", rate_hz=timer_hz,
+                                       observation_timeout_s=3600.0, executor=executor)], env)
         try:
             driver.wait_for_peer()
             periods = np.diff(driver.listen(observation, timer_cycles)) * 1e6
@@ -208,7 +215,11 @@ def print_bench_ros(r: dict) -> None:
     print(f"  echo node    p50 {r['echo_events_p50_us']:8.0f} us   p99 {r['echo_events_p99_us']:8.0f} us   "
           "(rclpy's EventsExecutor)")
     print(f"  policy node  p50 {r['rtt_p50_us']:8.0f} us   p99 {r['rtt_p99_us']:8.0f} us   "
-          f"({r['rtt_over_echo_p50']:.2f}x / {r['rtt_over_echo_p99']:.2f}x the echo)")
+          f"({r['rtt_over_echo_p50']:.2f}x / {r['rtt_over_echo_p99']:.2f}x the echo; executor {r['executor']})")
+    for name in EXECUTORS:
+        if f"rtt_{name}_p50_us" in r:
+            print(f"  policy node  p50 {r[f'rtt_{name}_p50_us']:8.0f} us   p99 {r[f'rtt_{name}_p99_us']:8.0f} us   "
+                  f"(executor {name})")
     print(f"  of which in the node (its diagnostics): inference p50 {r['node_inference_p50_us']:.0f} us, the rest "
           f"of its callback (checks, limits, the publish; CPU time) p50 {r['node_handling_p50_us']:.0f} us; beyond the echo "
           f"and the inference: {r['rtt_p50_us'] - r['echo_p50_us'] - r['node_inference_p50_us']:.0f} us")

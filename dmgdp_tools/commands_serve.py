@@ -7,6 +7,8 @@ import argparse
 import json
 import sys
 
+from dmgdp_runtime.node_params import EXECUTORS
+
 
 def _closed_loop_args(sub) -> None:
     p = sub.add_parser("closed-loop", help="policy node + MuJoCo bridge as two processes over ROS 2 topics")
@@ -134,6 +136,8 @@ def _bench_ros_args(sub) -> None:
     p.add_argument("--rate-hz", type=float, default=50.0, help="--robots: each robot's observation rate")
     p.add_argument("--seconds", type=float, default=5.0, help="--robots: how long each set-up runs at --rate-hz")
     p.add_argument("--fleet-threads", type=int, default=1, help="--robots: the fleet node's onnxruntime threads")
+    p.add_argument("--executor", choices=EXECUTORS,
+                   help="the nodes' executor (default: the node's); the round trip is measured under each")
     p.set_defaults(func=_bench_ros)
 
 
@@ -142,11 +146,12 @@ def _bench_ros(args: argparse.Namespace) -> int:
         from .bench_fleet import bench_fleet, print_bench_fleet
 
         print_bench_fleet(bench_fleet(args.model, robots=args.robots, rate_hz=args.rate_hz, seconds=args.seconds,
-                                      fleet_threads=args.fleet_threads))
+                                      fleet_threads=args.fleet_threads, executor=args.executor))
         return 0
     from .bench_ros import bench_ros, print_bench_ros
 
-    print_bench_ros(bench_ros(args.model, count=args.requests, timer_hz=args.timer_hz, timer_cycles=args.timer_cycles))
+    print_bench_ros(bench_ros(args.model, count=args.requests, timer_hz=args.timer_hz, timer_cycles=args.timer_cycles,
+                              executor=args.executor))
     return 0
 
 

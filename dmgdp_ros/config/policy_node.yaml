@@ -43,3 +43,4 @@
     seed: 0
     threads: 1                      # 1..the CPU count
     diagnostics_period_s: 1.0
+    executor: events                # events (C++ dispatch) or single_threaded

@@ -32,12 +32,10 @@ from collections import Counter
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
-from rcl_interfaces.srv import SetParameters
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.signals import SignalHandlerOptions
-from rclpy.task import Future
 from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
 
@@ -50,7 +48,7 @@ from dmgdp_runtime.runtime import ModelError, PolicyRuntime
 from .batching import Batching
 from .guards import guard_services
 from .observations import JointStateReader, from_multi_array
-from .reload import ModelReloads
+from .reload import LoadModelServer, LoadWaiter, ModelReloads
 from .robot import NOT_ACTIVE, Robot
 from .safety import CommandLimits
 from .sources import ObservationAssembler, parse_source
@@ -85,7 +83,7 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
         self._pending: list[Robot] = []  # fleet, event mode: robots whose new observation waits for the batch
         self._entities: list = []
         # The watchdog is a thread of its own on steady time (time.monotonic), not an executor callback:
-        # neither a stopped /clock nor a stuck inference can silence it, and the executor stays the
+        # neither a stopped /clock nor a stuck inference can silence it, and the executor stays a
         # single-threaded one (the multi-threaded executor is slower: docs/sweeps-and-benchmarks.md)
         self.shut_down = threading.Event()  # the shutdown transition ran: the process ends
         self._watchdog_stop = threading.Event()
@@ -93,8 +91,10 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
         self._loading: str | None = None  # the path the worker thread loads, if one does
         self._loader: threading.Thread | None = None
         self._loaded: tuple | None = None  # what the worker hands over: path, sha256, runtime or None, reason
-        self._load_waiters: list[Future] = []  # ~/load_model calls waiting for the load's outcome
-        self._load_done = self.create_guard_condition(self._on_model_loaded)
+        self._load_waiters: list[LoadWaiter] = []  # ~/load_model calls waiting for the load's outcome
+        self._reload_lock = threading.Lock()
+        self._reloads_open = False
+        self._load_server: LoadModelServer | None = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self.create_timer(self.p.diagnostics_period_s, self._on_diagnostics)
@@ -170,14 +170,14 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
         self.destroy_entities()
         self.runtime, self.robots = None, []
-        self._wait_for_load("the node was cleaned up while the model loaded")
+        self.end_reloads("the node was cleaned up while the model loaded")
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:
         self.shut_down.set()  # the finalized state is the end: the serving loop returns after this callback
         self.stop_serving("shutting down")
         self.destroy_entities()
-        self._wait_for_load("the node shut down while the model loaded")
+        self.end_reloads("the node shut down while the model loaded")
         return TransitionCallbackReturn.SUCCESS
 
     def stop_serving(self, why: str) -> None:
@@ -245,11 +245,8 @@ class PolicyNode(ModelReloads, Batching, LifecycleNode):
         for robot in self.robots:
             robot.create_entities(observation_qos, self.on_incompatible_qos("observation"))
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._entities = [self.diagnostics_pub,
-                          # its own group: the call waits for the load (a coroutine), and a waiting callback
-                          # holds its group, which must not be the one of the observations
-                          self.create_service(SetParameters, "~/load_model", self._on_load_model,
-                                              callback_group=MutuallyExclusiveCallbackGroup())]
+        self._entities = [self.diagnostics_pub]
+        self._open_reloads()
         if p.robots:  # the whole fleet at once, beside each robot's own
             self._entities += [self.create_service(SetBool, "~/enable", self._on_enable_all),
                                self.create_service(Trigger, "~/reset", self._on_reset_all)]
@@ -396,7 +393,7 @@ def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             return node, 1  # on_configure logged why, as FATAL: nothing more to say
         node.trigger_activate()
-    executor = SingleThreadedExecutor()
+    executor = {"events": EventsExecutor, "single_threaded": SingleThreadedExecutor}[node.p.executor]()
     executor.add_node(node)
     code = 0
     while not (stop.is_set() or node.shut_down.is_set()):
@@ -411,6 +408,7 @@ def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
     if code == 0 and not node.shut_down.is_set():
         node.stop_serving("stopped by a signal")
     node.destroy_entities()  # the watchdog thread ends before the node and the context go
+    node.end_reloads("the node stopped while the model loaded")
     executor.shutdown(timeout_sec=SHUTDOWN_GRACE_S / 2)
     return node, code
 
