@@ -12,6 +12,8 @@ doubled from R while fewer than 0.1 % of the ticks are late, or halved from R un
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import os
 import subprocess
 import sys
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+from rclpy.experimental import EventsExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
@@ -46,6 +49,9 @@ class _Fleet:
                                                    lambda _, i=i: self._on_action(i), QOS)
                      for i, n in enumerate(names)]
         self.sent_at: list[float | None] = [None] * len(names)  # the unanswered observation's send time
+        # the driver's own cost per message must stay far below the nodes' (800 messages a second and
+        # more each way): rclpy's C++ EventsExecutor, which spends the least per message here
+        self.executor = EventsExecutor()
 
     def _on_action(self, i: int) -> None:
         if self.sent_at[i] is not None:
@@ -55,7 +61,18 @@ class _Fleet:
     def wait_for_peers(self, timeout: float = 60.0) -> None:
         if not spin_until(self.node, lambda: all(peer_connected(p, s) for p, s in zip(self.pubs, self.subs)), timeout):
             raise RuntimeError("the serving nodes did not appear on DDS")
-        self.run(20.0, 0.5)  # warm-up: the first inferences and DDS paths
+
+    @contextlib.contextmanager
+    def measured(self):
+        """The node on the driver's executor while a set-up is measured (the waits spin it alone)."""
+        self.executor.add_node(self.node)
+        gc.collect()
+        gc.freeze()  # the driver's own collector passes must not stall its ticks
+        try:
+            self.run(20.0, 0.5)  # warm-up: the first inferences and DDS paths
+            yield self
+        finally:
+            self.executor.remove_node(self.node)
 
     def run(self, rate_hz: float, seconds: float) -> dict:
         n = len(self.pubs)
@@ -67,7 +84,7 @@ class _Fleet:
         next_tick, k = start, 0
         while next_tick - start < seconds:
             while (wait := next_tick - time.perf_counter()) > 0:
-                rclpy.spin_once(self.node, timeout_sec=wait)
+                self.executor.spin_once(timeout_sec=wait)
             i = k % n
             ticks += 1
             if self.sent_at[i] is None:
@@ -97,10 +114,11 @@ def _rss_mb(procs: list[subprocess.Popen]) -> float:
 
 def _measure(fleet: _Fleet, procs: list[subprocess.Popen], robots: int, rate_hz: float, seconds: float) -> dict:
     fleet.wait_for_peers()
-    result = fleet.run(rate_hz, seconds)
-    result["rss_mb"] = _rss_mb(procs)
-    result["max_rate_hz"] = robots * _highest_rate(fleet, rate_hz, result["late_fraction"] < LATE_LIMIT,
-                                                   min(seconds, 2.0))
+    with fleet.measured():
+        result = fleet.run(rate_hz, seconds)
+        result["rss_mb"] = _rss_mb(procs)
+        result["max_rate_hz"] = robots * _highest_rate(fleet, rate_hz, result["late_fraction"] < LATE_LIMIT,
+                                                       min(seconds, 2.0))
     return result
 
 
@@ -123,7 +141,7 @@ def _highest_rate(fleet: _Fleet, rate_hz: float, holds: bool, seconds: float) ->
 
 
 def bench_fleet(model: str | Path, robots: int, rate_hz: float, seconds: float = 5.0, fleet_threads: int = 1,
-                executor: str | None = None) -> dict:
+                executor: str | None = None, batch_window_s: float | None = None) -> dict:
     """The fleet node runs onnxruntime on `fleet_threads` intra-op threads (its batches are where a second
     core helps); each single-robot node on one, as N of them already share the cores."""
     env = loopback_ros_env()
@@ -132,14 +150,15 @@ def bench_fleet(model: str | Path, robots: int, rate_hz: float, seconds: float =
     observation = PolicyRuntime(model).reference_observation().astype(np.float64)
     node = [str(Path(sys.executable).parent / "policy_node")]
     executor = executor or PolicyNodeParameters.default("executor")
+    batch_window_s = PolicyNodeParameters.default("batch_window_s") if batch_window_s is None else batch_window_s
     setups = {"fleet": [node + ros_args(model_path=str(model), observation_timeout_s=3600.0, robots=names,
-                                        threads=fleet_threads, executor=executor)],
+                                        threads=fleet_threads, executor=executor, batch_window_s=batch_window_s)],
               "single": [node + ros_args(model_path=str(model), observation_timeout_s=3600.0, executor=executor)
                          + ["-r", f"__ns:=/{n}"] for n in names]}
     rclpy.init()
     fleet = _Fleet(names, observation)
     result = {"model": str(model), "robots": robots, "rate_hz": rate_hz, "seconds": seconds,
-              "fleet_threads": fleet_threads, "executor": executor}
+              "fleet_threads": fleet_threads, "executor": executor, "batch_window_s": batch_window_s}
     try:
         for setup, commands in setups.items():
             procs = [subprocess.Popen(c, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -162,7 +181,8 @@ def print_bench_fleet(r: dict) -> None:
     import json
 
     print(f"{r['robots']} robots at {r['rate_hz']:g} Hz each ({r['seconds']:g} s, ticks staggered), "
-          f"one fleet node ({r['fleet_threads']} onnxruntime thread(s)) vs one node per robot, executor {r['executor']}:")
+          f"one fleet node ({r['fleet_threads']} onnxruntime thread(s), batch window {r['batch_window_s'] * 1e3:g} ms) "
+          f"vs one node per robot, executor {r['executor']}:")
     for setup in ("fleet", "single"):
         print(f"  {setup:6}  round trip p50 {r[f'{setup}_rtt_p50_us']:7.0f} us  p99 {r[f'{setup}_rtt_p99_us']:7.0f} us  "
               f"late {100 * r[f'{setup}_late_fraction']:6.2f} %  {r[f'{setup}_actions_per_s']:6.0f} actions/s  "

@@ -33,11 +33,8 @@ QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Reliabili
 
 
 def echo_main(executor: str = "single_threaded") -> int:
-    """The echo node, spun by rclpy's SingleThreadedExecutor or its experimental C++ EventsExecutor.
-    The policy node cannot use the latter: it has no guard conditions ("Guard conditions not
-    supported") and does not run coroutine callbacks (it passes the coroutine of an async service
-    to send_response, a TypeError), and the node's ~/load_model is a coroutine that answers once the
-    worker thread's load is done, so that serving never waits for a load."""
+    """The echo node, spun by rclpy's SingleThreadedExecutor or its experimental C++ EventsExecutor
+    (the policy node's two `executor` choices): the floor of a round trip through an rclpy node."""
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.experimental import EventsExecutor
 
@@ -199,8 +196,10 @@ def bench_ros(model: str | Path, count: int = 2000, timer_hz: float = 500.0, tim
         finally:
             stop_process(proc)
         jitter = np.abs(periods - 1e6 / timer_hz)
+        # a period longer than 1.5 nominal ones is a tick that never came (or came a period late)
         result.update(timer_hz=timer_hz, timer_cycles=timer_cycles, timer_period_p50_us=float(np.median(periods)),
-                      timer_jitter_p99_us=float(np.percentile(jitter, 99)))
+                      timer_jitter_p99_us=float(np.percentile(jitter, 99)), timer_period_max_us=float(periods.max()),
+                      timer_missed=int((periods > 1.5e6 / timer_hz).sum()))
     finally:
         driver.node.destroy_node()
         rclpy.try_shutdown()
@@ -227,7 +226,8 @@ def print_bench_ros(r: dict) -> None:
           f"{r['reload_s'] * 1e3:.0f} ms, longest gap between actions {r['reload_max_gap_ms']:.1f} ms "
           f"({r['reload_max_gap_periods']:.2f} periods; {r['no_reload_max_gap_ms']:.1f} ms in the second before)")
     print(f"timer mode at {r['timer_hz']:.0f} Hz, {r['timer_cycles']} cycles seen by a subscriber: "
-          f"period p50 {r['timer_period_p50_us']:.0f} us, |jitter| p99 {r['timer_jitter_p99_us']:.0f} us")
+          f"period p50 {r['timer_period_p50_us']:.0f} us, |jitter| p99 {r['timer_jitter_p99_us']:.0f} us, longest "
+          f"{r['timer_period_max_us']:.0f} us, {r['timer_missed']} periods over 1.5x (missed)")
     print(json.dumps(r))
 
 

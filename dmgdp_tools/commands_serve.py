@@ -136,6 +136,8 @@ def _bench_ros_args(sub) -> None:
     p.add_argument("--rate-hz", type=float, default=50.0, help="--robots: each robot's observation rate")
     p.add_argument("--seconds", type=float, default=5.0, help="--robots: how long each set-up runs at --rate-hz")
     p.add_argument("--fleet-threads", type=int, default=1, help="--robots: the fleet node's onnxruntime threads")
+    p.add_argument("--batch-window-s", type=float,
+                   help="--robots: the fleet node's batch_window_s (default: the node's)")
     p.add_argument("--executor", choices=EXECUTORS,
                    help="the nodes' executor (default: the node's); the round trip is measured under each")
     p.set_defaults(func=_bench_ros)
@@ -146,7 +148,8 @@ def _bench_ros(args: argparse.Namespace) -> int:
         from .bench_fleet import bench_fleet, print_bench_fleet
 
         print_bench_fleet(bench_fleet(args.model, robots=args.robots, rate_hz=args.rate_hz, seconds=args.seconds,
-                                      fleet_threads=args.fleet_threads, executor=args.executor))
+                                      fleet_threads=args.fleet_threads, executor=args.executor,
+                                      batch_window_s=args.batch_window_s))
         return 0
     from .bench_ros import bench_ros, print_bench_ros
 

@@ -22,6 +22,7 @@ while the node keeps serving. Only numpy and onnxruntime do the work here (throu
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -395,6 +396,10 @@ def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
         node.trigger_activate()
     executor = {"events": EventsExecutor, "single_threaded": SingleThreadedExecutor}[node.p.executor]()
     executor.add_node(node)
+    # What start-up made (rclpy, onnxruntime, the model) stays out of the collector's full passes, which
+    # would otherwise walk it all and stall a callback by milliseconds now and then
+    gc.collect()
+    gc.freeze()
     code = 0
     while not (stop.is_set() or node.shut_down.is_set()):
         try:
