@@ -29,8 +29,8 @@ def control_period(env) -> float:
     inner = env.unwrapped
     for name in ("point_env", "ant_env"):
         inner = getattr(inner, name, inner)
-    if not hasattr(inner, "dt") and hasattr(inner, "_control_timestep"):  # OGBench's manipulation envs
-        return float(inner._control_timestep)
+    if not hasattr(inner, "dt") and hasattr(inner, "control_timestep"):  # OGBench's manipulation envs
+        return float(inner.control_timestep())
     return float(inner.dt)
 
 
