@@ -169,8 +169,9 @@ def test_joint_state_observations_are_reordered_by_joint_name(start, node_models
     assert probe.status_where(lambda v: v["dropped_malformed"] == "1")["processed"] == "1"
 
 
-def test_load_model_swaps_a_compatible_model_and_refuses_the_rest(start, node_models):
-    node, probe = start(model_path=node_models["k1"])
+@pytest.mark.parametrize("executor", ["events", "single_threaded"])
+def test_load_model_swaps_a_compatible_model_and_refuses_the_rest(start, node_models, executor):
+    node, probe = start(model_path=node_models["k1"], executor=executor)
     probe.request(OBS)
     ok, reason = load_model(probe, node_models["corrupt"])
     assert not ok and "corrupt.onnx" in reason
