@@ -53,3 +53,19 @@ def sample_std(values) -> float:
     """The sample standard deviation (ddof 1), what every reported +- is; 0.0 for fewer than two values."""
     values = np.asarray(values, dtype=np.float64)
     return float(values.std(ddof=1)) if values.size > 1 else 0.0
+
+
+def window_percentiles(values, qs) -> list[float]:
+    """np.percentile's default (linear) percentiles of a short window of floats, by one sort in plain
+    Python: a node's diagnostics timer runs between two actions, and np.percentile of a 1000-long deque
+    costs several times as much (its first call, 20 ms here, stalled a 1 kHz timer). NaN when empty."""
+    ordered = sorted(values)
+    if not ordered:
+        return [float("nan")] * len(qs)
+    out = []
+    for q in qs:
+        position = (len(ordered) - 1) * q / 100.0
+        low = int(position)
+        high = min(low + 1, len(ordered) - 1)
+        out.append(ordered[low] + (ordered[high] - ordered[low]) * (position - low))
+    return out

@@ -129,3 +129,16 @@ def test_streams_served_in_one_batch_act_as_if_each_were_served_alone(model):
         np.testing.assert_array_equal(batch.action[1], reference.act(observations[1]).action)
     together[0].reset()
     assert together[0].prev is None and together[1].prev is not None
+
+
+def test_window_percentiles_are_numpys_linear_percentiles():
+    from collections import deque
+
+    from dmgdp_runtime.scores import window_percentiles
+
+    rng = np.random.default_rng(0)
+    for size in (1, 2, 3, 10, 999, 1000):
+        window = deque(rng.exponential(300.0, size).tolist(), maxlen=1000)
+        np.testing.assert_allclose(window_percentiles(window, (0, 50, 99, 100)),
+                                   np.percentile(np.asarray(window), [0, 50, 99, 100]), rtol=1e-12)
+    assert all(np.isnan(window_percentiles([], (50, 99))))

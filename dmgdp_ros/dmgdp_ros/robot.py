@@ -27,6 +27,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from dmgdp_runtime.dds import WARN_EVERY_S, keep_last_qos
 from dmgdp_runtime.node_params import MAX_RATE_HZ
 from dmgdp_runtime.runtime import NonFiniteObservation, ObservationError, OutOfBoundsObservation, PolicyStream
+from dmgdp_runtime.scores import window_percentiles
 
 from .observations import MalformedObservation
 from .safety import safe_action
@@ -417,8 +418,8 @@ class Robot:
             level, message = DiagnosticStatus.WARN, "disarmed: repeating the safe action until ~/enable"
         if self.stale:
             level, message = DiagnosticStatus.WARN, f"no observation for more than {p.observation_timeout_s} s"
-        latency = np.percentile(self.latency_us, [50, 99]) if self.latency_us else (float("nan"),) * 2
-        handling = np.percentile(self.handling_us, 50) if self.handling_us else float("nan")
+        latency = window_percentiles(self.latency_us, (50, 99))
+        handling = window_percentiles(self.handling_us, (50,))[0]
         values = {"inference_p50_us": f"{latency[0]:.1f}", "inference_p99_us": f"{latency[1]:.1f}",
                   "handling_p50_us": f"{handling:.1f}",
                   **{k: str(counters[k]) for k in ("received", "processed", "dropped_malformed", "dropped_nonfinite",
