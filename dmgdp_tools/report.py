@@ -131,7 +131,8 @@ def _table_rows(table: dict[str, dict[str, list[float]]], columns: list[str],
             if not values:
                 cells.append("")
                 continue
-            text = f"{fmt.format(np.mean(values))} ± {fmt.format(sample_std(values))} (n = {len(values)})"
+            spread = f" ± {fmt.format(sample_std(values))}" if len(values) > 1 else ""  # one seed has no spread
+            text = f"{fmt.format(np.mean(values))}{spread} (n = {len(values)})"
             cells.append(f"**{text}**" if means[c] == best else text)
             csv_rows.append({"dataset": dataset, "column": c, "mean": f"{np.mean(values):.3f}",
                              "std": f"{sample_std(values):.3f}", "seeds": len(values)})

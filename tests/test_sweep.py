@@ -173,8 +173,8 @@ def test_the_report_gives_the_success_rate_of_goal_reaching_runs(tmp_path):
                                       f"50,1,0,5.0,0.1\n100,1,0,{finals[0]},{finals[1]}\n")
     report = write_report(sweep, out_dir=tmp_path / "out")
     table = (tmp_path / "out" / "report.md").read_text()
-    assert "| pointmaze/umaze-v0 | 10.0 ± 0.0 (n = 1) | **25.0 ± 7.1 (n = 2)** |" in table  # ddof 1: 5 * sqrt(2)
-    assert "Final success rate" in table and "| pointmaze/umaze-v0 | 50% ± 0% (n = 1) | **70% ± 14% (n = 2)** |" in table
+    assert "| pointmaze/umaze-v0 | 10.0 (n = 1) | **25.0 ± 7.1 (n = 2)** |" in table  # ddof 1: 5 * sqrt(2)
+    assert "Final success rate" in table and "| pointmaze/umaze-v0 | 50% (n = 1) | **70% ± 14% (n = 2)** |" in table
     rows = (tmp_path / "out" / "report.csv").read_text().splitlines()
     assert rows[0] == "dataset,column,mean,std,seeds,success_mean,success_std" and rows[2].endswith(",0.700,0.141")
     assert report["columns"] == ["bc", "dql"]
@@ -206,9 +206,9 @@ def test_the_report_tables_success_only_runs_and_averages_ogbench_tasks_per_seed
     report = write_report(sweep, out_dir=tmp_path / "out")
     table = (tmp_path / "out" / "report.md").read_text()
     assert "D4RL-normalised" not in table and report["columns"] == ["bc", "dmgdp-onestep"]
-    assert "| ogbench:cube-single-play-singletask-task1-v0 | 10% ± 0% (n = 1) | **53% ± 42% (n = 3)** |" in table
+    assert "| ogbench:cube-single-play-singletask-task1-v0 | 10% (n = 1) | **53% ± 42% (n = 3)** |" in table
     # seed 3 never finished task 2, so the average is over seeds 1 and 2: (0.6, 0.3)
-    assert "| cube-single-play-v0 (tasks 1, 2 averaged) | 20% ± 0% (n = 1) | **45% ± 21% (n = 2)** |" in table
+    assert "| cube-single-play-v0 (tasks 1, 2 averaged) | 20% (n = 1) | **45% ± 21% (n = 2)** |" in table
     assert "Not finished (left out): ogbench_cube-single-play-singletask-task2-v0__dmgdp-onestep__seed3" in table
     rows = list(csv.DictReader(open(tmp_path / "out" / "report.csv")))
     averaged = [r for r in rows if r["dataset"].startswith("cube-single-play-v0") and r["column"] == "dmgdp-onestep"]
