@@ -122,7 +122,7 @@ class PolicyNodeParameters:
     diagnostics_period_s: float = field(default=1.0, metadata=_doc(
         'period of /diagnostics, > 0'))
     executor: str = field(default='events', metadata=_doc(
-        "events: rclpy's EventsExecutor (C++ dispatch, the least time per message: docs/node.md); "
+        "events: rclpy's EventsExecutor (C++ dispatch, the least time per message: reports/node-cost); "
         "single_threaded: rclpy's SingleThreadedExecutor"))
 
     def check(self) -> "PolicyNodeParameters":

@@ -5,7 +5,6 @@ instead (`success` false, `message` or the parameter results' `reason` set), and
 from __future__ import annotations
 
 import functools
-import inspect
 
 from rcl_interfaces.msg import SetParametersResult
 
@@ -39,15 +38,6 @@ def _guarded(node, name: str, callback):
         reason = f"refused: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else 'no message'}"
         node.get_logger().error(f"{name}: {reason}", throttle_duration_sec=WARN_EVERY_S)
         return refusal(request, response, reason)
-
-    if inspect.iscoroutinefunction(callback):
-        @functools.wraps(callback)
-        async def guarded_async(request, response):
-            try:
-                return await callback(request, response)
-            except Exception as exc:  # a callback's own failure is this request's refusal
-                return refuse(request, response, exc)
-        return guarded_async
 
     @functools.wraps(callback)
     def guarded(request, response):
