@@ -5,7 +5,9 @@ export timed in one `dmgdp bench inference` run (alternating rounds, one thread)
 kept in score-cost.jsonl and not run again; the timing is run again over all exports each time.
 Writes score-cost.md (the table) and score-cost.png (score against inference p50).
 
-    .venv/bin/python reports/onestep-vs-chain/score_cost.py [SWEEP_DIR]     (default runs/sweeps/onestep-vs-chain)
+    .venv/bin/python reports/onestep-vs-chain/score_cost.py [SWEEP_DIR] [LABEL=RUN_DIR ...]
+SWEEP_DIR defaults to runs/sweeps/onestep-vs-chain; each LABEL=RUN_DIR adds a finished run outside
+the sweep (a `dmgdp distill` run, say) as a row of its own.
 """
 
 from __future__ import annotations
@@ -28,12 +30,20 @@ K_OF_FORM = {"chain": (1, 5, 10, 50), "onestep": (1, 10)}
 EPISODES, SEED = 10, 100
 
 
-def finished_trials(sweep_dir: Path) -> list[tuple[str, dict, Path]]:
+def finished_trials(sweep_dir: Path, extra: dict[str, Path]) -> list[tuple[str, dict, Path]]:
+    """(name, config, checkpoint) of the sweep's finished trials (name DATASET__LABEL__SEED) and of the
+    extra runs whose checkpoint reached its last step (named DATASET__LABEL__seedN alike)."""
     trials = []
     for run in sorted((sweep_dir / "runs").glob("*/")):
         result, checkpoint = run / "result.json", run / "checkpoint.pt"
         if result.exists() and json.loads(result.read_text()).get("done") and checkpoint.exists():
             trials.append((run.name, json.loads((run / "config.json").read_text()), checkpoint))
+    for label, run in extra.items():
+        config = json.loads((run / "config.json").read_text())
+        evals = (run / "eval.csv").read_text().splitlines() if (run / "eval.csv").exists() else []
+        if len(evals) > 1 and int(evals[-1].split(",")[0]) >= config["steps"]:
+            name = f"{config['dataset'].replace('/', '-')}__{label}__seed{config['seed']}"
+            trials.append((name, config, run / "checkpoint.pt"))
     return trials
 
 
@@ -131,10 +141,12 @@ def plot(table: list[tuple]) -> None:
 
 
 def main() -> None:
-    sweep_dir = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "runs" / "sweeps" / "onestep-vs-chain"
+    args = sys.argv[1:]
+    sweep_dir = Path(args.pop(0)) if args and "=" not in args[0] else ROOT / "runs" / "sweeps" / "onestep-vs-chain"
+    extra = {label: Path(run) for label, run in (a.split("=", 1) for a in args)}
     exports = ROOT / "runs" / "score-cost"
     exports.mkdir(parents=True, exist_ok=True)
-    rows = evaluate(finished_trials(sweep_dir), exports)
+    rows = evaluate(finished_trials(sweep_dir, extra), exports)
     if not rows:
         raise SystemExit(f"{sweep_dir}: no finished trial with a checkpoint")
     plot(write_table(rows, time_models(rows)))
