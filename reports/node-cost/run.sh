@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The policy node's own cost per message and what it serves at 1 kHz and as a fleet, the shipped
 # one-step model, one run on one machine (a quiet one: nothing else CPU-bound beside it):
-#   bash reports/node-cost/run.sh > reports/node-cost/figures.txt 2>&1
+#   bash reports/node-cost/run.sh > reports/node-cost/figures-N.txt 2>&1
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
