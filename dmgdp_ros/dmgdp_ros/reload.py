@@ -68,7 +68,7 @@ class LoadModelServer:
                 self.node.get_logger().error(f"load_model service: {type(exc).__name__}: {exc}")
 
     def destroy(self) -> None:
-        """After the waiting calls have been answered (ModelReloads._wait_for_load)."""
+        """After the waiting calls have been answered (ModelReloads.end_reloads)."""
         self._stop.set()
         self._thread.join()
         self._executor.shutdown(timeout_sec=1.0)
