@@ -60,11 +60,10 @@ def task_of(name: str) -> tuple[str, int] | None:
     """`ogbench:cube-single-play-singletask-task2-v0` -> (`cube-single-play-v0`, 2): the play data
     and the task number, the unit OGBench's tables average over; None for any other dataset name
     (or a singletask name without its task number, OGBench's default task)."""
-    try:
-        match = _parse(name) if is_ogbench_dataset(name) else None
-    except DatasetError:
+    match = SINGLETASK.fullmatch(name[len(PREFIX):]) if is_ogbench_dataset(name) else None
+    if match is None or not match["task"]:
         return None
-    return (split_name(name)[0], int(match["task"])) if match and match["task"] else None
+    return f"{match['env']}-{match['kind']}-{match['v']}", int(match["task"])
 
 
 def data_path(play_name: str, root: Path | None = None) -> Path:

@@ -9,6 +9,8 @@ import threading
 import time
 
 import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 RELIABILITY = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT,
@@ -65,3 +67,9 @@ def spin_until(node, condition, timeout_s: float) -> bool:
             return False
         rclpy.spin_once(node, timeout_sec=0.05)
     return True
+
+
+def make_executor(name: str):
+    """The executor a policy node's `executor` parameter names (node_params.EXECUTORS): rclpy's C++
+    EventsExecutor ("events") or its SingleThreadedExecutor ("single_threaded")."""
+    return {"events": EventsExecutor, "single_threaded": SingleThreadedExecutor}[name]()

@@ -25,7 +25,7 @@ from std_msgs.msg import Float64MultiArray
 
 from dmgdp_runtime.runtime import PolicyRuntime
 
-from dmgdp_runtime.dds import wait_for_peer
+from dmgdp_runtime.dds import make_executor, wait_for_peer
 from dmgdp_runtime.node_params import EXECUTORS, PolicyNodeParameters, ros_args
 from dmgdp_runtime.processes import loopback_ros_env, stop_process
 
@@ -35,14 +35,11 @@ QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=Reliabili
 def echo_main(executor: str = "single_threaded") -> int:
     """The echo node, spun by rclpy's SingleThreadedExecutor or its experimental C++ EventsExecutor
     (the policy node's two `executor` choices): the floor of a round trip through an rclpy node."""
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.experimental import EventsExecutor
-
     rclpy.init()
     node = rclpy.create_node("echo_node")
     pub = node.create_publisher(Float64MultiArray, "action", QOS)
     node.create_subscription(Float64MultiArray, "observation", lambda msg: pub.publish(msg), QOS)
-    spinner = {"single_threaded": SingleThreadedExecutor, "events": EventsExecutor}[executor]()
+    spinner = make_executor(executor)
     spinner.add_node(node)
     try:
         while rclpy.ok():  # spin_once, not spin: the EventsExecutor's spin() does not return on SIGINT

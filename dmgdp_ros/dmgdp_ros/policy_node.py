@@ -33,15 +33,13 @@ from collections import Counter
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.experimental import EventsExecutor
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
 
 from dmgdp_runtime import contract as C
-from dmgdp_runtime.dds import SHUTDOWN_GRACE_S, WARN_EVERY_S, exit_guard, keep_last_qos
+from dmgdp_runtime.dds import SHUTDOWN_GRACE_S, WARN_EVERY_S, exit_guard, keep_last_qos, make_executor
 from dmgdp_runtime.goals import DESIRED_GOAL
 from dmgdp_runtime.node_params import RUNTIME_PARAMETERS, PolicyNodeParameters, typed
 from dmgdp_runtime.runtime import ModelError, PolicyRuntime
@@ -394,7 +392,7 @@ def _serve_until(stop: threading.Event) -> tuple[PolicyNode | None, int]:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             return node, 1  # on_configure logged why, as FATAL: nothing more to say
         node.trigger_activate()
-    executor = {"events": EventsExecutor, "single_threaded": SingleThreadedExecutor}[node.p.executor]()
+    executor = make_executor(node.p.executor)
     executor.add_node(node)
     # What start-up made (rclpy, onnxruntime, the model) stays out of the collector's full passes, which
     # would otherwise walk it all and stall a callback by milliseconds now and then
