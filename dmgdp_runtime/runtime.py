@@ -408,9 +408,10 @@ class PolicyRuntime:
         return draw_noise(rng, rows, self.candidates, (self.n_timesteps + 1, self.act_dim))
 
     def _run(self, inside, obs, prev_obs, prev_act, noise):
-        action, q, ood = self.session.run(None, {C.OBSERVATION: obs, C.NOISE: noise,
-                                                 C.PREV_OBSERVATION: prev_obs, C.PREV_ACTION: prev_act})
-        action = np.clip(action, self.action_low, self.action_high)  # NaN stays NaN: the node's check sees it
+        action, q, ood = self.session.run(C.OUTPUTS, {C.OBSERVATION: obs, C.NOISE: noise,
+                                                      C.PREV_OBSERVATION: prev_obs, C.PREV_ACTION: prev_act})
+        # clipped in place (np.clip's own checks cost more than the bounds); NaN stays NaN: the node's check sees it
+        np.minimum(np.maximum(action, self.action_low, out=action), self.action_high, out=action)
         # A NaN OOD score, or any observation outside the bounds (even clipped), scores 0.
         keep = np.isfinite(ood) & inside
         if not keep.all():

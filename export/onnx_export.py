@@ -155,10 +155,10 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
     obs_n = g.op("Mul", g.op("Sub", C.OBSERVATION, g.const(normalizer.obs_mean)), g.const(1.0 / normalizer.obs_std))
     obs_k = obs_n if k == 1 else g.op("Reshape", g.op("Tile", g.op("Unsqueeze", obs_n, g.const([1])),
                                                         g.const([1, k, 1])), g.const([-1, obs_dim]))
-    noise = g.op("Reshape", C.NOISE, g.const([-1, n + 1, act_dim]))
     if n == 0:
-        a = _onestep_actions(g, served, obs_k, g.op("Squeeze", noise, g.const([1])))
+        a = _onestep_actions(g, served, obs_k, g.op("Reshape", C.NOISE, g.const([-1, act_dim])))
     else:
+        noise = g.op("Reshape", C.NOISE, g.const([-1, n + 1, act_dim]))
         slots = g.op("Split", noise, g.const([1] * (n + 1)), axis=1, n_out=n + 1)
         a = _chain_actions(g, served, obs_k, [g.op("Squeeze", s, g.const([1])) for s in slots], obs_dim, act_dim)
 
@@ -185,17 +185,15 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
     g.nodes.append(g.helper.make_node("Identity", [q_sel], [C.Q_VALUE]))
     g.nodes.append(g.helper.make_node("Add", [g.op("Mul", a_sel, g.const(half)), g.const(center)], [C.ACTION]))
 
-    # OOD score: the stacked discriminator on (prev s, prev a, s, a)
+    # OOD score: the stacked discriminator on (prev s, prev a, s, a); the previous pair enters raw, its
+    # normalisation folded into the first layer (it feeds nothing else)
     if agent.discriminator is not None:
-        prev_n = g.op("Mul", g.op("Sub", C.PREV_OBSERVATION, g.const(normalizer.obs_mean)),
-                      g.const(1.0 / normalizer.obs_std))
-        prev_a = g.op("Mul", g.op("Sub", C.PREV_ACTION, g.const(center)), g.const(1.0 / half))
-        d_in = g.op("Concat", prev_n, prev_a, obs_n, a_sel, axis=1)
         net = agent.discriminator.net
-        d = d_in
-        for layer, act in ((net[0], "LeakyRelu"), (net[2], "LeakyRelu"), (net[4], "Sigmoid")):
-            d = g.linear(d, layer)
-            d = g.op(act, d, alpha=0.01) if act == "LeakyRelu" else g.op(act, d)
+        d = g.op("Gemm", g.op("Concat", C.PREV_OBSERVATION, C.PREV_ACTION, obs_n, a_sel, axis=1),
+                 *(g.const(v) for v in _raw_prev_pair_layer(net[0], normalizer, center, half)))
+        d = g.op("LeakyRelu", d, alpha=0.01)
+        d = g.op("LeakyRelu", g.linear(d, net[2]), alpha=0.01)
+        d = g.op("Sigmoid", g.linear(d, net[4]))
         g.nodes.append(g.helper.make_node("Squeeze", [d, g.const([1])], [C.OOD_SCORE]))
     else:  # no discriminator: a constant 1 per row, shaped like q_value
         g.nodes.append(g.helper.make_node("Add", [g.op("Mul", q_sel, g.const(0.0)), g.const(1.0)], [C.OOD_SCORE]))
@@ -208,6 +206,18 @@ def build_graph(agent, normalizer: Normalizer, action_low, action_high, candidat
     outputs = [vi(C.ACTION, TensorProto.FLOAT, ["batch", act_dim]), vi(C.Q_VALUE, TensorProto.FLOAT, ["batch"]),
                vi(C.OOD_SCORE, TensorProto.FLOAT, ["batch"])]
     return g.helper.make_graph(g.nodes, "dmgdp_policy", inputs, outputs, g.initializers)
+
+
+def _raw_prev_pair_layer(layer: nn.Linear, normalizer: Normalizer, center, half) -> tuple[np.ndarray, np.ndarray]:
+    """(W^T, b) of D's first layer for inputs whose first obs_dim + act_dim entries are the previous
+    observation and action in raw units: W x_n + b with x_n = (x - offset) / scale per entry."""
+    w, b = layer.weight.detach().double().numpy(), layer.bias.detach().double().numpy()
+    pre = len(normalizer.obs_mean) + len(center)
+    offset = np.concatenate([normalizer.obs_mean, center]).astype(np.float64)
+    scale = np.concatenate([normalizer.obs_std, half]).astype(np.float64)
+    w_raw = w.copy()
+    w_raw[:, :pre] = w[:, :pre] / scale
+    return w_raw.T, b - w_raw[:, :pre] @ offset
 
 
 def served_steps(agent) -> int:

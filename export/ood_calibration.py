@@ -9,8 +9,8 @@ scale, the share of training pairs (fed as served: the policy's action in the la
 less like the data:
 
     z(x)      = (x - mu) / sigma                    per-dimension standardisation (of states, of steps)
-    m(x)      = min_j ||z(x) - c_j||^2              squared distance to the nearest of M data samples c_j
-                                                    (a random subset; the tail is fitted on others)
+    m(x)      = min_j ||z(x) - c_j||^2              squared distance to the nearest of M centres c_j
+                                                    (k-means of the data; the tail is fitted on other states)
     t_m(x)    = min(1, 0.5 exp(-(m(x) - m50) / b)),  b = (m99 - m50) / ln 50
     t_D(pair) = min(1, 0.5 exp((D - D50) / b_D)),     b_D = (D50 - D01) / ln 50
     ood_score = min(t_D(pair), t_m(s), t_m(s - s_prev))     (no t_D for a model without D)
@@ -49,7 +49,9 @@ from dmgdp_runtime.windowed import cusum_constants
 NODE_PREFIX = "ood_calibration_"  # the transform's nodes: `dmgdp quantize` keeps them fp32
 PAIR_SCORE = "ood_calibration_pair_score"  # the graph's former ood_score (D, or 1), before the transform
 CUSUM_STRETCHES, CUSUM_STRETCH_STEPS = 8, 1000  # the data's episodes the windowed score is set on
-CENTRES = 4096  # M: the distance costs B x M x obs_dim multiply-adds per call (70 k for HalfCheetah)
+CENTRES = 256  # M: the distance reads M x obs_dim weights per call (the served cost: docs/export-and-ood.md)
+FIT_ROWS = 65536  # the states the centres are fitted on
+KMEANS_ITERATIONS = 20
 CALIBRATION_ROWS = 4096
 TAIL_AT_Q01 = 0.01
 
@@ -68,27 +70,57 @@ class Tail:
         spread = sign * (median - one_percent)
         return cls(median, spread / math.log(0.5 / TAIL_AT_Q01), sign) if spread > 1e-9 else None
 
+    def log_affine(self) -> tuple[float, float]:
+        """(rate, offset) with log t(x) = min(0, rate x + offset): the form the graph computes."""
+        rate = self.sign / self.scale
+        return rate, math.log(0.5) - rate * self.median
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         return np.minimum(1.0, 0.5 * np.exp(self.sign * (np.asarray(x, np.float64) - self.median) / self.scale))
 
 
+def kmeans(x: np.ndarray, k: int, seed: int = 0, iterations: int = KMEANS_ITERATIONS) -> np.ndarray:
+    """k centres of the rows of x: k-means++ seeding, then Lloyd's iterations (an empty cluster keeps
+    its centre). Centres that summarise the data let a few hundred stand in for thousands of samples."""
+    rng = np.random.default_rng(seed)
+    centres = [x[rng.integers(len(x))]]
+    nearest = ((x - centres[0]) ** 2).sum(axis=1)
+    for _ in range(1, k):
+        total = nearest.sum()
+        pick = rng.choice(len(x), p=nearest / total) if total > 0 else rng.integers(len(x))
+        centres.append(x[pick])
+        nearest = np.minimum(nearest, ((x - x[pick]) ** 2).sum(axis=1))
+    c = np.array(centres)
+    for _ in range(iterations):
+        label = (-2 * x @ c.T + (c ** 2).sum(axis=1)).argmin(axis=1)
+        counts = np.bincount(label, minlength=k)
+        sums = np.zeros_like(c)
+        np.add.at(sums, label, x)
+        filled = counts > 0
+        c[filled] = sums[filled] / counts[filled, None]
+    return c
+
+
 @dataclass(frozen=True)
 class StateDistance:
-    """m(s): squared standardised distance to the nearest of M training states."""
+    """m(s): squared standardised distance to the nearest of M centres (k-means of training states)."""
     mean: np.ndarray  # [obs_dim]
     std: np.ndarray  # [obs_dim]
     centres: np.ndarray  # [M, obs_dim], standardised
 
     @classmethod
     def fit(cls, observations: np.ndarray, seed: int = 0) -> tuple[StateDistance, np.ndarray]:
-        """The distance, and its values on as many other training states (a centre is at 0 from itself)."""
+        """The distance, with CENTRES k-means centres of a random half of the states (at most
+        FIT_ROWS), and its values on as many other training states as calibrate it (CALIBRATION_ROWS)."""
         x = np.asarray(observations, np.float64)
         mean = x.mean(axis=0)
         std = np.maximum(x.std(axis=0), 1e-6)  # a constant dimension (a fixed goal) stays strict, not infinite
         order = np.random.default_rng(seed).permutation(len(x))
-        m = min(CENTRES, len(x) // 2)
-        distance = cls(mean, std, (x[order[:m]] - mean) / std)
-        return distance, distance(x[order[m:2 * m]])
+        fit_rows = min(FIT_ROWS, len(x) // 2)
+        z = (x - mean) / std
+        held_out = order[fit_rows:fit_rows + CALIBRATION_ROWS]
+        distance = cls(mean, std, kmeans(z[order[:fit_rows]], min(CENTRES, fit_rows), seed))
+        return distance, distance(x[held_out])
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:
         z = (np.atleast_2d(np.asarray(observations, np.float64)) - self.mean) / self.std
@@ -134,7 +166,8 @@ class OodCalibration:
     def describe(self) -> str:
         """The metadata value (JSON): how the score was made; the centres live in the graph."""
         tail = lambda t: None if t is None else {"median": t.median, "scale": t.scale}  # noqa: E731
-        return json.dumps({"centres": len(self.terms[0].distance.centres), "tail_at_q01": TAIL_AT_Q01,
+        return json.dumps({"centres": len(self.terms[0].distance.centres), "centres_from": "k-means",
+                           "tail_at_q01": TAIL_AT_Q01,
                            "pair_score": tail(self.pair_tail), **{f"{t.view}_distance": tail(t.tail) for t in self.terms}})
 
 
@@ -166,25 +199,31 @@ def add_calibration(graph: onnx.GraphProto, calibration: OodCalibration) -> None
                                            **attrs))
         return out
 
-    def tail(x: str, t: Tail, name: str) -> str:  # min(1, 0.5 exp(sign (x - median) / b))
-        exponent = node("Mul", node("Sub", x, const(f"{name}_median", t.median)), const(f"{name}_rate", t.sign / t.scale))
-        return node("Min", node("Mul", node("Exp", exponent), const(f"{name}_half", 0.5)), const(f"{name}_one", 1.0))
-
     axis = const("axis", np.array([1], np.int64))
 
-    def nearest(x: str, d: StateDistance, name: str) -> str:  # [B]: min_j ||z(x) - c_j||^2
-        z = node("Mul", node("Sub", x, const(f"{name}_mean", d.mean)), const(f"{name}_inv_std", 1.0 / d.std))
-        z_sq = node("ReduceSum", node("Mul", z, z), axis, keepdims=1)  # [B, 1]
-        cross = node("MatMul", z, const(f"{name}_centres_t_x_neg2", -2.0 * d.centres.T))  # [B, M]
-        centres_sq = const(f"{name}_centres_sq", (d.centres ** 2).sum(axis=1))
-        return node("ReduceMin", node("Add", node("Add", cross, z_sq), centres_sq), axis, keepdims=0)
+    def log_tail(x: str, t: Tail, name: str) -> str:  # rate x + offset: log t(x) before the cap at 0
+        rate, offset = t.log_affine()
+        return node("Add", node("Mul", x, const(f"{name}_rate", rate)), const(f"{name}_offset", offset))
+
+    def log_distance_tail(v: str, d: StateDistance, t: Tail, name: str) -> str:
+        """[B]: log t(min_j ||z - c_j||^2) before the cap, z = (v - mean) / std. The tail's rate is negative,
+        so rate * min_j (...) = max_j (rate * ...), and ||z||^2 is the same for every j:
+        rate ||z||^2 + max_j (rate (||c_j||^2 - 2 z.c_j)) + offset, with the rate and the 1 / std folded
+        into two constant products."""
+        rate, offset = t.log_affine()
+        centred = node("Sub", v, const(f"{name}_mean", d.mean))
+        z_sq = node("ReduceSumSquare", node("Mul", centred, const(f"{name}_root_rate_inv_std", np.sqrt(-rate) / d.std)),
+                    axis, keepdims=0)  # -rate ||z||^2
+        scores = node("Gemm", centred, const(f"{name}_centres", -2.0 * rate * d.centres.T / d.std[:, None]),
+                      const(f"{name}_centres_bias", rate * (d.centres ** 2).sum(axis=1) + offset))
+        return node("Sub", node("ReduceMax", scores, axis, keepdims=0), z_sq)
 
     views = {"state": lambda: C.OBSERVATION, "step": lambda: node("Sub", C.OBSERVATION, C.PREV_OBSERVATION)}
-    tails = [tail(nearest(views[term.view](), term.distance, term.view), term.tail, term.view)
-             for term in calibration.terms]
+    logs = [log_distance_tail(views[term.view](), term.distance, term.tail, term.view) for term in calibration.terms]
     if calibration.pair_tail is not None:
-        tails.append(tail(PAIR_SCORE, calibration.pair_tail, "pair"))
-    node("Min", *tails, out=C.OOD_SCORE)
+        logs.append(log_tail(PAIR_SCORE, calibration.pair_tail, "pair"))
+    # min over the terms of min(1, t) = exp(min(0, min of the logs)): one Exp for every term
+    node("Exp", node("Min", *logs, const("zero", 0.0)), out=C.OOD_SCORE)
 
 
 def _feed(meta: dict[str, str], transitions, rows: np.ndarray, rng: np.random.Generator) -> dict:

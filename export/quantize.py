@@ -104,7 +104,7 @@ def quantize_model(model: str | Path, out: str | Path, episodes: int = 10, seed:
         raise ExportError(f"model {path}: no critic layer found (a Gemm / MatMul taking obs_dim + act_dim inputs "
                           "that q_value depends on)")
     # the OOD distance's products: squared distances need more than one uint8 scale can hold
-    support = [n.name for n in proto.graph.node if n.name.startswith(NODE_PREFIX) and n.op_type == "MatMul"]
+    support = [n.name for n in proto.graph.node if n.name.startswith(NODE_PREFIX) and n.op_type in ("MatMul", "Gemm")]
     quantized = quantize_int8(proto.SerializeToString(), served_feeds(meta, transitions, 8, rows, seed=0),
                               keep + support)
     meta = {**meta, C.META_PRECISION: "int8", C.META_SOURCE_MODEL_SHA256: hashlib.sha256(source).hexdigest()}

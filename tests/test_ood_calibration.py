@@ -10,8 +10,8 @@ import onnxruntime as ort
 import pytest
 
 from dmgdp_runtime import contract as C
-from export.ood_calibration import (NODE_PREFIX, PAIR_SCORE, DistanceTerm, StateDistance, Tail, fit_calibration,
-                                    served_feeds)
+from export.ood_calibration import (CENTRES, NODE_PREFIX, PAIR_SCORE, DistanceTerm, StateDistance, Tail,
+                                    fit_calibration, kmeans, served_feeds)
 from export.onnx_export import ExportError, calibrate_ood_score, model_training_data, read_model
 from tests.helpers import SMALL, run_cli
 
@@ -36,6 +36,19 @@ def test_the_state_distance_is_the_nearest_standardised_training_state():
     brute = min(float(((z[0] - c) ** 2).sum()) for c in distance.centres)
     assert distance(point)[0] == pytest.approx(brute, rel=1e-6)
     assert (held_out > 0).all()  # no held-out state is a centre
+
+
+def test_kmeans_centres_are_the_clusters_means_and_summarise_the_data_better_than_as_many_samples():
+    rng = np.random.default_rng(2)
+    means = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    blobs = np.concatenate([m + 0.1 * rng.standard_normal((300, 2)) for m in means])
+    found = kmeans(blobs, 3)
+    np.testing.assert_allclose(found[np.argsort(found @ [1.0, 3.0])], means, atol=0.05)
+    cloud = rng.standard_normal((20000, 4))  # 64 centres, or the best of five draws of 64 of its points
+    fit, held = cloud[:10000], cloud[10000:]
+    nearest = lambda c: (((held[:, None] - c[None]) ** 2).sum(-1)).min(1)  # noqa: E731
+    best_subset = min(nearest(fit[rng.choice(10000, 64, replace=False)]).mean() for _ in range(5))
+    assert nearest(kmeans(fit, 64)).mean() < 0.9 * best_subset
 
 
 def test_a_constant_dimension_keeps_the_distance_finite_and_strict():
@@ -72,7 +85,7 @@ def test_the_graph_serves_the_smallest_tail_of_d_of_the_state_and_of_the_step(
         hopper_model, plain_model, datasets_root, monkeypatch):
     meta, t = _data(hopper_model, datasets_root, monkeypatch)
     described = json.loads(meta[C.META_OOD_CALIBRATION])
-    assert described["centres"] == min(4096, len(t.observations) // 2) and described["pair_score"] is not None
+    assert described["centres"] == min(CENTRES, len(t.observations) // 2) and described["pair_score"] is not None
     calibration = fit_calibration(onnx.load(str(plain_model)).SerializeToString(), meta, t)  # as the export fitted it
     assert [term.view for term in calibration.terms] == ["state", "step"]
     assert calibration.terms[0].tail.median == pytest.approx(described["state_distance"]["median"])

@@ -36,10 +36,11 @@ def test_an_int8_model_keeps_the_contract_and_says_its_precision_and_source(int8
     assert runtime.precision == "int8" and PolicyRuntime(hopper_model).precision == "fp32"
     assert report["passed"] and report["episodes"] == 2 and report["measure"] == "normalized_score_mean"
     # the twin critics (4 layers each) stay fp32: their error would move the choice among the candidates
-    assert report["fp32_products"] == 8 and sum(n.op_type == "Gemm" for n in proto.graph.node) == 8
-    # so do the OOD score's distances (the state's and the step's): squared distances outgrow one uint8 scale
-    products = [n.op_type for n in proto.graph.node if n.name.startswith(NODE_PREFIX) and "MatMul" in n.op_type]
-    assert products == ["MatMul", "MatMul"]
+    # and so do the OOD score's distances (the state's and the step's): squared distances outgrow one uint8 scale
+    distances = [n.op_type for n in proto.graph.node
+                 if n.name.startswith(NODE_PREFIX) and ("Gemm" in n.op_type or "MatMul" in n.op_type)]
+    assert distances == ["Gemm", "Gemm"]
+    assert report["fp32_products"] == 8 and sum(n.op_type == "Gemm" for n in proto.graph.node) == 8 + 2
     # in action units, at most the action range (2 here): a candidate switch moves the action that far
     assert 0 < report["mean_abs_action_diff"] <= report["max_abs_action_diff"] <= 2.0 + 1e-6
 

@@ -1,6 +1,8 @@
 """Where a one-step model's onnxruntime time goes at batch 1, one thread: a one-node graph (the cost
-of a call), the actor alone, the whole graph, and the whole graph with Mish as ONNX's `Mish` op.
-    .venv/bin/python reports/node-cost/graph_cost.py [MODEL.onnx]"""
+of a call), the actor alone, the whole graph, the whole graph with Mish as ONNX's `Mish` op, other
+models' whole graphs (an earlier export of the same checkpoint), and what other students would cost
+(random weights, the served student's input and output sizes: only the time is measured).
+    .venv/bin/python reports/node-cost/graph_cost.py [MODEL.onnx [OTHER.onnx ...]]"""
 
 import sys
 import time
@@ -8,26 +10,30 @@ import time
 import numpy as np
 import onnx
 import onnxruntime as ort
-from onnx import TensorProto, helper
+from onnx import TensorProto, helper, numpy_helper
 
 MISH = ["Min", "Exp", "Add", "Mul", "Add", "Div", "Mul"]  # the export's Mish, node by node
 
 
-def p50_us(model: bytes, iters: int = 3000) -> float:
+def p50s_us(models: list[bytes], rounds: int = 10, per_round: int = 300) -> list[float]:
+    """Each model's p50 per call, timed in alternating rounds so that all share the machine's state
+    (this VM's speed drifts by tens of percent within minutes)."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = options.inter_op_num_threads = 1
     options.log_severity_level = 3
-    session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
-    feeds = {i.name: np.zeros([d if isinstance(d, int) else 1 for d in i.shape], np.float32)
-             for i in session.get_inputs()}
-    for _ in range(200):
-        session.run(None, feeds)
-    times = []
-    for _ in range(iters):
-        start = time.perf_counter()
-        session.run(None, feeds)
-        times.append(time.perf_counter() - start)
-    return float(np.percentile(times, 50) * 1e6)
+    sessions = [ort.InferenceSession(m, options, providers=["CPUExecutionProvider"]) for m in models]
+    feeds = [{i.name: np.zeros([d if isinstance(d, int) else 1 for d in i.shape], np.float32)
+              for i in s.get_inputs()} for s in sessions]
+    times = [[] for _ in sessions]
+    for r in range(rounds):
+        for session, feed, t in zip(sessions, feeds, times):
+            for _ in range(200 if r == 0 else 20):
+                session.run(None, feed)
+            for _ in range(per_round):
+                start = time.perf_counter()
+                session.run(None, feed)
+                t.append(time.perf_counter() - start)
+    return [float(np.percentile(t, 50) * 1e6) for t in times]
 
 
 def with_mish_op(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -44,18 +50,57 @@ def with_mish_op(model: onnx.ModelProto) -> onnx.ModelProto:
     return model
 
 
-def main(path: str) -> None:
-    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 17])
-    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 17])
+def student(inputs: int, outputs: int, hidden: list[int], activation: str) -> onnx.ModelProto:
+    """An MLP student as the export writes one (Concat(z, s), Gemm and activation per layer, Clip),
+    with random weights: Mish in the export's seven nodes, or an activation onnxruntime fuses into Gemm."""
+    rng = np.random.default_rng(0)
+    nodes, inits, h, sizes = [], [], "x", [inputs, *hidden, outputs]
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        inits += [numpy_helper.from_array((rng.standard_normal((a, b)) / np.sqrt(a)).astype(np.float32), f"w{i}"),
+                  numpy_helper.from_array(np.zeros(b, np.float32), f"b{i}")]
+        nodes.append(helper.make_node("Gemm", [h, f"w{i}", f"b{i}"], [f"g{i}"]))
+        h = f"g{i}"
+        if i == len(sizes) - 2:
+            break
+        if activation == "Mish":
+            e = [f"m{i}_{j}" for j in range(7)]
+            nodes += [helper.make_node("Min", [h, "twenty"], [e[0]]), helper.make_node("Exp", [e[0]], [e[1]]),
+                      helper.make_node("Add", [e[1], "two"], [e[2]]), helper.make_node("Mul", [e[1], e[2]], [e[3]]),
+                      helper.make_node("Add", [e[3], "two"], [e[4]]), helper.make_node("Div", [e[3], e[4]], [e[5]]),
+                      helper.make_node("Mul", [h, e[5]], [e[6]])]
+            h = e[6]
+        else:
+            nodes.append(helper.make_node(activation, [h], [f"a{i}"]))
+            h = f"a{i}"
+    nodes.append(helper.make_node("Clip", [h, "minus_one", "one"], ["y"]))
+    inits += [numpy_helper.from_array(np.float32(v), n) for v, n in
+              ((20.0, "twenty"), (2.0, "two"), (-1.0, "minus_one"), (1.0, "one"))]
+    graph = helper.make_graph(nodes, "student", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, inputs])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, outputs])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    return model
+
+
+def main(path: str, others: list[str]) -> None:
+    full = onnx.load(path)
+    obs_dim, act_dim = (d.dim_value for d in (full.graph.input[0].type.tensor_type.shape.dim[1],
+                                              full.graph.output[0].type.tensor_type.shape.dim[1]))
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, obs_dim])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, obs_dim])
     identity = helper.make_model(helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x], [y]),
                                  opset_imports=[helper.make_opsetid("", 18)])
-    full = onnx.load(path)
     actor = onnx.utils.Extractor(full).extract_model(["observation", "noise"], ["action"])
-    mish = with_mish_op(onnx.load(path))
-    for name, model in (("one Identity node", identity), ("actor alone", actor), ("whole graph", full),
-                        ("whole graph, Mish op", mish)):
-        print(f"{name:22} {len(model.graph.node):3d} nodes  p50 {p50_us(model.SerializeToString()):7.1f} us")
+    rows = [("one Identity node", identity), ("actor alone", actor), ("whole graph", full),
+            ("whole graph, Mish op", with_mish_op(onnx.load(path)))]
+    rows += [(f"whole graph of {other}", onnx.load(other)) for other in others]
+    for hidden, activation in (([256] * 3, "Mish"), ([256] * 3, "Relu"), ([256] * 2, "Relu"), ([128] * 2, "Relu")):
+        rows.append((f"student {'x'.join(map(str, hidden))} {activation}", student(obs_dim + act_dim, act_dim,
+                                                                                 hidden, activation)))
+    print(f"# {path}")
+    for (name, model), us in zip(rows, p50s_us([m.SerializeToString() for _, m in rows])):
+        print(f"{name:60} {len(model.graph.node):3d} nodes  p50 {us:7.1f} us")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "models/halfcheetah-medium-dmgdp-onestep.onnx")
+    main(sys.argv[1] if len(sys.argv) > 1 else "models/halfcheetah-medium-dmgdp-onestep.onnx", sys.argv[2:])
