@@ -23,6 +23,8 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT))
+from dmgdp_runtime.scores import sample_std  # noqa: E402
 DMGDP = str(ROOT / ".venv" / "bin" / "dmgdp")
 EVALS = HERE / "score-cost.jsonl"
 BENCH = HERE / "score-cost-bench.json"
@@ -107,19 +109,19 @@ def write_table(rows: list[dict], p50: dict[str, float]) -> list[tuple]:
     table = []
     for (dataset, label, k), values in sorted(cells.items()):
         scores, times = [v[0] for v in values], [v[1] for v in values]
-        std = float(np.std(scores, ddof=1)) if len(scores) > 1 else float("nan")
+        std = sample_std(scores)
         table.append((dataset, label, k, float(np.mean(scores)), std, float(np.mean(times))))
-        lines.append(f"| {dataset} | {label} | {k} | {np.mean(scores):.1f} +- {std:.1f} | "
+        spread = f" +- {std:.1f}" if len(scores) > 1 else ""  # one seed has no spread
+        lines.append(f"| {dataset} | {label} | {k} | {np.mean(scores):.1f}{spread} | "
                      f"{', '.join(str(v[2]) for v in values)} | {np.mean(times):.0f} |")
     (HERE / "score-cost.md").write_text(
         f"`dmgdp eval CHECKPOINT --candidates K --episodes {EPISODES} --seed {SEED}` for every row; inference p50 "
         "from one `dmgdp bench inference` run over all exports (score-cost-bench.json). std: ddof 1 over seeds "
-        "(nan with one seed).\n\n" + "\n".join(lines) + "\n")
+        "(none shown with one seed).\n\n" + "\n".join(lines) + "\n")
     return table
 
 
 def plot(table: list[tuple]) -> None:
-    sys.path.insert(0, str(ROOT))
     from dmgdp_core.plots import pyplot
 
     plt = pyplot()
@@ -128,7 +130,7 @@ def plot(table: list[tuple]) -> None:
     for ax, dataset in zip(axes[0], datasets):
         for label in sorted({t[1] for t in table if t[0] == dataset}):
             mine = sorted((t for t in table if t[0] == dataset and t[1] == label), key=lambda t: t[5])
-            ax.errorbar([t[5] for t in mine], [t[3] for t in mine], yerr=[0 if np.isnan(t[4]) else t[4] for t in mine],
+            ax.errorbar([t[5] for t in mine], [t[3] for t in mine], yerr=[t[4] for t in mine],
                         marker="o", capsize=3, label=label)
             for t in mine:
                 ax.annotate(f"K={t[2]}", (t[5], t[3]), textcoords="offset points", xytext=(4, -10), fontsize=7)
