@@ -29,11 +29,13 @@ def test_onnx_matches_torch_on_the_same_noise(checkpoint, tmp_path, candidates):
     rng = np.random.default_rng(3)
     obs = rng.standard_normal((5, 7)).astype(np.float32)
     noise = rng.standard_normal((5, candidates, 6, 3)).astype(np.float32)
-    prev_act = np.zeros((5, 3), np.float32) + np.array([0.0, 0.0, 0.5], np.float32)
+    # a previous pair unlike the current one: D reads it raw, its normalisation folded into its first layer
+    prev_obs = (3.0 * rng.standard_normal((5, 7)) + 1.0).astype(np.float32)
+    prev_act = (np.array([0.0, 0.0, 0.5]) + rng.uniform(-0.5, 0.5, (5, 3))).astype(np.float32)
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     action, q, ood = session.run([C.ACTION, C.Q_VALUE, C.OOD_SCORE], {
-        C.OBSERVATION: obs, C.NOISE: noise, C.PREV_OBSERVATION: obs, C.PREV_ACTION: prev_act})
-    want = torch_reference(agent, norm, info["action_low"], info["action_high"], obs, noise, obs, prev_act)
+        C.OBSERVATION: obs, C.NOISE: noise, C.PREV_OBSERVATION: prev_obs, C.PREV_ACTION: prev_act})
+    want = torch_reference(agent, norm, info["action_low"], info["action_high"], obs, noise, prev_obs, prev_act)
     np.testing.assert_allclose(action, want[0], atol=1e-5)
     np.testing.assert_allclose(q, want[1], atol=1e-4, rtol=1e-5)
     np.testing.assert_allclose(ood, want[2], atol=1e-5)
