@@ -130,9 +130,15 @@ class Agent(nn.Module):
         return noise[: b.obs.shape[0]], raw, raw_pair
 
     @torch.no_grad()
-    def _teacher_actions(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """The teacher's chain from a^N = z (noise slot 0): the deterministic DDIM map, or the training
-        sampler with fresh noise at each step (`distill_sampler`). z: [B, 1, A] -> [B, A]."""
+    def _teacher_actions(self, b: Batch, z: torch.Tensor) -> torch.Tensor:
+        """What the student copies (`distill_sampler`): the teacher's chain from a^N = z (noise slot 0),
+        the deterministic DDIM map or the training sampler with fresh noise at each step; or the
+        teacher's served action drawn once for the state (b.served_act). z: [B, 1, A] -> [B, A]."""
+        obs = b.obs
+        if self.config.distill_sampler == "served":
+            if b.served_act is None:
+                raise ValueError("distill_sampler 'served' needs batches with served_act (ReplayBuffer.set_served)")
+            return b.served_act
         if self.config.distill_sampler == "ddim":
             return self.actor.sample_ddim(obs, z[:, 0])
         noise = torch.randn(self.actor.noise_shape(obs.shape[0]), device=obs.device)
@@ -251,7 +257,7 @@ class Agent(nn.Module):
         with the teacher's chain from the same z in the place of the data (no gradient into the teacher)."""
         cfg, spec = self.config, self.config.spec
         z, raw, raw_pair = student
-        distill = losses.distill_loss(raw, self._teacher_actions(b.obs, z))
+        distill = losses.distill_loss(raw, self._teacher_actions(b, z))
         action = raw.clamp(-1.0, 1.0)
         score = None
         if spec.use_discriminator and cfg.student_disc:
@@ -335,14 +341,17 @@ class Agent(nn.Module):
         return self.student if self.student is not None else self.actor
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, candidates: int, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """The served policy. obs: [B, S] normalised; noise: [B, K, *served.noise_shape(1)[1:]] or None
-        -> [B, A] in [-1, 1]: K samples per state, one taken by `select_candidate`."""
+    def act(self, obs: torch.Tensor, candidates: int, noise: torch.Tensor | None = None,
+            policy: nn.Module | None = None) -> torch.Tensor:
+        """The served policy (or `policy`, the teacher say, served the same way). obs: [B, S] normalised;
+        noise: [B, K, *policy.noise_shape(1)[1:]] or None -> [B, A] in [-1, 1]: K samples per state, one
+        taken by `select_candidate`."""
+        policy = policy or self.served
         batch = obs.shape[0]
         obs_k = obs.repeat_interleave(candidates, dim=0)
         if noise is not None:
             noise = noise.reshape(batch * candidates, *noise.shape[2:])
-        actions = self.served.sample(obs_k, noise)
+        actions = policy.sample(obs_k, noise)
         if candidates == 1:
             return actions
         q = self.critic_target.q_min(obs_k, actions).view(batch, candidates)

@@ -41,7 +41,7 @@ ACTOR_UPDATES = ("chain", "edp")
 DISC_PAIRS = ("successor", "neighbour")  # replay.ReplayBuffer
 ACTORS = ("chain", "onestep")
 FREEZABLE = ("teacher", "discriminator", "critic")  # what serves: the diffusion chain, or a one-step student distilled from it
-DISTILL_SAMPLERS = ("ddim", "stochastic")
+DISTILL_SAMPLERS = ("ddim", "stochastic", "served")
 RENAMED = {"eval_candidates": "candidates"}  # config keys of files written under an older name
 
 
@@ -105,9 +105,13 @@ class TrainConfig:
     actor: str = "chain"
     # beta: weight of the student's distillation loss ||mu(s, z) - chain(s, z)||^2 (mean over action dims)
     distill_weight: float = 1.0
-    # the teacher's chain the student copies from the same z: "ddim" (deterministic, a map of z) or
-    # "stochastic" (the training sampler with fresh noise at each step: the student learns its average)
+    # what the student copies: the teacher's chain from the same z, "ddim" (deterministic, a map of z) or
+    # "stochastic" (the training sampler with fresh noise at each step: the student learns its average);
+    # or "served", the teacher as the chain model serves it, the best of `teacher_candidates` chain
+    # samples by min(Q'_1, Q'_2), drawn once per training state when the run starts (a frozen teacher:
+    # `dmgdp distill`), so that one pass learns what the critic's choice among K samples adds
     distill_sampler: str = "ddim"
+    teacher_candidates: int = 50
     # dmgdp with a student: D judges the student's pairs and S_D enters the student's loss (the
     # teacher's confidence ratio then reads D on the student's actions); false: D judges the teacher's
     student_disc: bool = True
@@ -172,7 +176,7 @@ class TrainConfig:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"unknown algo {self.algo!r}; choose one of {sorted(ALGORITHMS)}")
         positive = ("steps", "batch_size", "hidden_dim", "n_timesteps", "policy_delay", "disc_steps",
-                    "ema_every", "backup_samples", "candidates", "log_every",
+                    "ema_every", "backup_samples", "candidates", "teacher_candidates", "log_every",
                     "checkpoint_every", "threads")
         for name in positive:
             if getattr(self, name) < 1:
@@ -203,6 +207,9 @@ class TrainConfig:
                              f"{self.frozen!r} with actor {self.actor!r}")
         if self.distill_sampler not in DISTILL_SAMPLERS:
             raise ValueError(f"unknown distill_sampler {self.distill_sampler!r}; choose one of {DISTILL_SAMPLERS}")
+        if self.distill_sampler == "served" and "teacher" not in self.frozen:
+            raise ValueError("distill_sampler 'served' draws the teacher's served actions once, so it needs a frozen "
+                             "teacher (frozen=teacher, as `dmgdp distill` sets)")
         if not self.distill_weight >= 0.0:
             raise ValueError(f"distill_weight must be >= 0, got {self.distill_weight=}")
         if self.disc_pair not in DISC_PAIRS:

@@ -22,6 +22,7 @@ class Batch(NamedTuple):
     mask: torch.Tensor  # [B] 1.0 where the stacked neighbour pair exists
     pair_obs: torch.Tensor  # [B, S] the second pair of D's input (TrainConfig.disc_pair): s' or s_n
     pair_act: torch.Tensor  # [B, A] a' or a_n
+    served_act: torch.Tensor | None = None  # [B, A] the frozen teacher's served action (ReplayBuffer.served)
 
 
 def episode_ids(has_next: np.ndarray) -> np.ndarray:
@@ -85,10 +86,23 @@ class ReplayBuffer:
         self.heldout = torch.from_numpy(data[heldout]).to(device)
         self.data = torch.from_numpy(data[~heldout]).to(device).contiguous()
         self.size = len(self.data)
+        self.served: torch.Tensor | None = None  # [size, A], a batch's served_act (set_served)
+
+    def training_states(self) -> torch.Tensor:
+        """[size, S]: the normalised state of every training row, in row order."""
+        return self.data[:, :self._widths[0]]
+
+    def set_served(self, actions: torch.Tensor) -> None:
+        """One action per training row (in the order of training_states) that batches carry as served_act."""
+        if actions.shape != (self.size, self._widths[1]):
+            raise ValueError(f"served actions of shape {list(actions.shape)} for {self.size} rows of "
+                             f"{self._widths[1]} action dims")
+        self.served = actions.to(self.data.device).contiguous()
 
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
         idx = torch.randint(self.size, (batch_size,), device=self.data.device, generator=generator)
-        return self._batch(self.data[idx])
+        batch = self._batch(self.data[idx])
+        return batch if self.served is None else batch._replace(served_act=self.served[idx])
 
     def heldout_batch(self) -> Batch | None:
         return self._batch(self.heldout) if len(self.heldout) else None

@@ -15,7 +15,7 @@ import torch
 from tqdm import tqdm
 
 from .agent import Agent
-from .checkpoint import CheckpointError, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
+from .checkpoint import CheckpointError, atomic_write, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .config import TrainConfig
 from .plots import plot_learning_curves
 from .data import Normalizer, load_dataset
@@ -26,6 +26,7 @@ from dmgdp_runtime.rollout import run_episodes
 from dmgdp_runtime.scores import reference_scores
 
 CHECKPOINT_NAME = "checkpoint.pt"
+SERVED_NAME = "served-actions.npy"  # distill_sampler "served": the teacher's served action per training row
 HOLDOUT = 2048  # transitions kept out of training for the diagnostics (at most a tenth of the data)
 # Fields that may differ between a run and its resumption (they do not change the maths done so far).
 RESUMABLE_FIELDS = {"steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "device", "threads"}
@@ -62,6 +63,8 @@ class Trainer:
             self._resume()
         elif init_from is not None:
             self._init_from(Path(init_from))
+        if config.distill_sampler == "served":
+            self.buffer.set_served(self._served_actions(resumed=self.start_step > 0))
 
     # ------------------------------------------------------------------ resume
     def _resume(self) -> None:
@@ -97,6 +100,28 @@ class Trainer:
         missing, unexpected = self.agent.load_state_dict(teacher.state_dict(), strict=False)
         if unexpected or any(not k.startswith("student.") for k in missing):
             raise CheckpointError(f"{path}'s networks do not fit this run: missing {missing}, unexpected {unexpected}")
+
+    def _served_actions(self, resumed: bool) -> torch.Tensor:
+        """The frozen teacher's served action for every training row: the best of `teacher_candidates`
+        chain samples by min(Q'_1, Q'_2), the critics as the run starts (they learn on afterwards), drawn
+        once with the run's seed and kept beside the checkpoint, which a resumed run reads back."""
+        cfg, path = self.config, self.out_dir / SERVED_NAME
+        if resumed:
+            if not path.exists():
+                raise CheckpointError(f"{path} is missing: the run's served actions were drawn when it started")
+            actions = torch.from_numpy(np.load(path, allow_pickle=False))
+            if actions.shape != (self.buffer.size, self.info.act_dim):
+                raise CheckpointError(f"{path} holds {list(actions.shape)}, not one action per training row")
+            return actions
+        states, rows = self.buffer.training_states(), []
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            for start in tqdm(range(0, len(states), 256), disable=not self.progress, unit="batch",
+                              desc=f"served actions, K = {cfg.teacher_candidates}"):
+                rows.append(self.agent.act(states[start:start + 256], cfg.teacher_candidates, policy=self.agent.actor))
+        actions = torch.cat(rows).cpu()
+        atomic_write(path, lambda f: np.save(f, actions.numpy(), allow_pickle=False))
+        return actions
 
     @staticmethod
     def _truncate_csv(path: Path, last_step: int) -> None:

@@ -70,7 +70,7 @@ def _distill(args: argparse.Namespace) -> int:
                                    ("eval_episodes", args.eval_episodes)) if v is not None},
               **parse_overrides(args.set)}
     result = Trainer(TrainConfig.from_dict(values), args.out, resume=args.resume,
-                     init_from=None if args.resume else args.checkpoint).run()
+                     init_from=args.checkpoint).run()  # used unless a checkpoint of this run exists
     print(json.dumps({"out": args.out, **result}))
     return 0
 

@@ -96,6 +96,39 @@ def test_without_a_q_term_the_student_learns_the_teachers_map(buffer):
     assert gap() < 0.2 * before
 
 
+def test_a_served_target_is_the_teachers_best_of_k_by_the_critics_min_q(buffer):
+    torch.manual_seed(0)
+    agent = Agent(_config("dmgdp", distill_sampler="served", frozen=("teacher",)), 5, 2)
+    obs = buffer.sample(16, torch.Generator().manual_seed(1)).obs
+    noise = torch.randn(16, 8, *agent.actor.noise_shape(1)[1:])
+    served = agent.act(obs, 8, noise, policy=agent.actor)
+    with torch.no_grad():
+        samples = agent.actor.sample(obs.repeat_interleave(8, 0), noise.reshape(16 * 8, *noise.shape[2:]))
+        q = agent.critic_target.q_min(obs.repeat_interleave(8, 0), samples).view(16, 8)
+    best = samples.view(16, 8, 2)[torch.arange(16), q.argmax(1)]
+    assert torch.equal(served, best)
+    assert not torch.equal(served, samples.view(16, 8, 2)[:, 0])  # the choice is not the first sample's
+    assert torch.equal(agent.act(obs, 1, noise[:, :1], policy=agent.actor), samples.view(16, 8, 2)[:, 0])
+
+
+def test_with_served_targets_the_student_copies_them_not_the_chain(buffer):
+    """`bc` (no Q term) with `distill_sampler=served`: whatever the teacher's chain does, the student
+    moves to the served action each row carries (here one constant action), from every z."""
+    torch.manual_seed(0)
+    agent = Agent(_config("bc", actor_lr=1e-3, distill_sampler="served", frozen=("teacher",)), 5, 2)
+    target = torch.tensor([0.6, -0.4])
+    buffer.set_served(target.expand(buffer.size, 2).clone())
+    gen = torch.Generator().manual_seed(0)
+    obs, z = buffer.sample(256, gen).obs, torch.randn(256, 1, 2)
+    for _ in range(300):
+        agent.update(buffer.sample(64, gen))
+    with torch.no_grad():
+        assert float((agent.student.sample(obs, z) - target).abs().max()) < 0.1
+        assert float((agent.actor.sample_ddim(obs, z[:, 0]) - target).abs().mean()) > 0.2  # not where the chain goes
+    with pytest.raises(ValueError, match="frozen teacher"):
+        _config("bc", distill_sampler="served")
+
+
 @pytest.mark.parametrize("candidates", [1, 4])
 def test_the_one_step_export_serves_what_torch_computes(tmp_path, candidates):
     ckpt = train_tiny(tmp_path / "run", actor="onestep")
@@ -141,3 +174,24 @@ def test_distill_trains_a_student_beside_the_frozen_teacher_and_d(hopper_model, 
             env_root=datasets_root)
     runtime = PolicyRuntime(tmp_path / "s.onnx")
     assert (runtime.form, runtime.candidates) == ("onestep", 1)
+
+
+def test_distill_of_the_served_teacher_draws_its_actions_once_and_a_resume_reads_them_back(
+        hopper_model, datasets_root, tmp_path):
+    from tests.helpers import run_cli
+
+    source, run = hopper_model.parent / "run" / "checkpoint.pt", tmp_path / "served"
+    args = ("distill", str(source), "--run-dir", str(run), "--eval-every", "0", "--set", "batch_size=32",
+            "--set", "checkpoint_every=10", "--set", "log_every=10", "--set", "distill_sampler=served",
+            "--set", "teacher_candidates=4")
+    run_cli(*args, "--steps", "10", env_root=datasets_root)
+    drawn = np.load(run / "served-actions.npy")
+    teacher, payload = agent_from_checkpoint(source)
+    assert drawn.shape[1] == teacher.act_dim and np.abs(drawn).max() <= 1.0
+    assert len(np.unique(drawn.round(5), axis=0)) > len(drawn) // 2  # an action per state, not one for all
+    run_cli(*args, "--steps", "20", "--resume", env_root=datasets_root)
+    np.testing.assert_array_equal(np.load(run / "served-actions.npy"), drawn)  # read back, not drawn again
+    assert agent_from_checkpoint(run / "checkpoint.pt")[1]["step"] == 20
+    (run / "served-actions.npy").unlink()
+    failed = run_cli(*args, "--steps", "30", "--resume", env_root=datasets_root, check=False)
+    assert failed.returncode != 0 and "served-actions.npy is missing" in failed.stderr
