@@ -346,7 +346,7 @@ class Agent(nn.Module):
         """The served policy (or `policy`, the teacher say, served the same way). obs: [B, S] normalised;
         noise: [B, K, *policy.noise_shape(1)[1:]] or None -> [B, A] in [-1, 1]: K samples per state, one
         taken by `select_candidate`."""
-        policy = policy or self.served
+        policy = self.served if policy is None else policy
         batch = obs.shape[0]
         obs_k = obs.repeat_interleave(candidates, dim=0)
         if noise is not None:

@@ -117,9 +117,8 @@ class StateDistance:
         std = np.maximum(x.std(axis=0), 1e-6)  # a constant dimension (a fixed goal) stays strict, not infinite
         order = np.random.default_rng(seed).permutation(len(x))
         fit_rows = min(FIT_ROWS, len(x) // 2)
-        z = (x - mean) / std
         held_out = order[fit_rows:fit_rows + CALIBRATION_ROWS]
-        distance = cls(mean, std, kmeans(z[order[:fit_rows]], min(CENTRES, fit_rows), seed))
+        distance = cls(mean, std, kmeans((x[order[:fit_rows]] - mean) / std, min(CENTRES, fit_rows), seed))
         return distance, distance(x[held_out])
 
     def __call__(self, observations: np.ndarray) -> np.ndarray:

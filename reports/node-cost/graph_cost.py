@@ -10,7 +10,7 @@ import time
 import numpy as np
 import onnx
 import onnxruntime as ort
-from onnx import TensorProto, helper, numpy_helper
+from onnx import TensorProto, helper
 
 MISH = ["Min", "Exp", "Add", "Mul", "Add", "Div", "Mul"]  # the export's Mish, node by node
 
@@ -51,33 +51,23 @@ def with_mish_op(model: onnx.ModelProto) -> onnx.ModelProto:
 
 
 def student(inputs: int, outputs: int, hidden: list[int], activation: str) -> onnx.ModelProto:
-    """An MLP student as the export writes one (Concat(z, s), Gemm and activation per layer, Clip),
-    with random weights: Mish in the export's seven nodes, or an activation onnxruntime fuses into Gemm."""
-    rng = np.random.default_rng(0)
-    nodes, inits, h, sizes = [], [], "x", [inputs, *hidden, outputs]
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-        inits += [numpy_helper.from_array((rng.standard_normal((a, b)) / np.sqrt(a)).astype(np.float32), f"w{i}"),
-                  numpy_helper.from_array(np.zeros(b, np.float32), f"b{i}")]
-        nodes.append(helper.make_node("Gemm", [h, f"w{i}", f"b{i}"], [f"g{i}"]))
-        h = f"g{i}"
-        if i == len(sizes) - 2:
-            break
-        if activation == "Mish":
-            e = [f"m{i}_{j}" for j in range(7)]
-            nodes += [helper.make_node("Min", [h, "twenty"], [e[0]]), helper.make_node("Exp", [e[0]], [e[1]]),
-                      helper.make_node("Add", [e[1], "two"], [e[2]]), helper.make_node("Mul", [e[1], e[2]], [e[3]]),
-                      helper.make_node("Add", [e[3], "two"], [e[4]]), helper.make_node("Div", [e[3], e[4]], [e[5]]),
-                      helper.make_node("Mul", [h, e[5]], [e[6]])]
-            h = e[6]
-        else:
-            nodes.append(helper.make_node(activation, [h], [f"a{i}"]))
-            h = f"a{i}"
-    nodes.append(helper.make_node("Clip", [h, "minus_one", "one"], ["y"]))
-    inits += [numpy_helper.from_array(np.float32(v), n) for v, n in
-              ((20.0, "twenty"), (2.0, "two"), (-1.0, "minus_one"), (1.0, "one"))]
-    graph = helper.make_graph(nodes, "student", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, inputs])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, outputs])], inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    """An MLP student written by the export's own GraphBuilder (Gemm per layer, Mish as the export writes
+    it, or an activation onnxruntime fuses into Gemm; Clip), with random weights: only its time counts."""
+    import torch
+
+    from export.onnx_export import OPSET, GraphBuilder
+
+    torch.manual_seed(0)
+    sizes = [inputs, *hidden, outputs]
+    layers = [torch.nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:])]
+    g, h = GraphBuilder(), "x"
+    for layer in layers[:-1]:
+        h = g.linear(h, layer)
+        h = g.mish(h) if activation == "Mish" else g.op(activation, h)
+    g.nodes.append(helper.make_node("Clip", [g.linear(h, layers[-1]), g.const(-1.0), g.const(1.0)], ["y"]))
+    graph = helper.make_graph(g.nodes, "student", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, inputs])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, outputs])], g.initializers)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
     model.ir_version = 8
     return model
 
