@@ -6,7 +6,7 @@ a new observation if its previous one has been answered; a tick that finds it st
 (the robot then waits, so that every action answers exactly one observation and its round trip is
 exact). The robots' ticks are staggered evenly over the period, as unsynchronised robots are. The
 figures: per-robot round trip p50 / p99, the late fraction, actions per second, the serving
-processes' resident memory, and the highest total rate each set-up sustains (per-robot rates
+processes' resident memory and CPU time per action (all their threads, user and system), and the highest total rate each set-up sustains (per-robot rates
 doubled from R while fewer than 0.1 % of the ticks are late, or halved from R until they are, then the
 bracket between the last rate that held and its double bisected three times), each set-up measured
 after WARM_UP_S at R.
@@ -120,10 +120,24 @@ def _rss_mb(procs: list[subprocess.Popen]) -> float:
     return total_kb / 1024.0
 
 
+def _cpu_s(procs: list[subprocess.Popen]) -> float:
+    """The processes' CPU time so far (every thread, user and system), in seconds."""
+    ticks = 0
+    for proc in procs:
+        # the fields after the command name, which may itself hold spaces and parentheses
+        fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        ticks += int(fields[11]) + int(fields[12])  # utime, stime
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
 def _measure(fleet: _Fleet, procs: list[subprocess.Popen], robots: int, rate_hz: float, seconds: float) -> dict:
     fleet.wait_for_peers()
     with fleet.measured(rate_hz):
+        cpu_s = _cpu_s(procs)
         result = fleet.run(rate_hz, seconds)
+        answered = result["actions_per_s"] * seconds
+        # what serving one observation costs the machine: per CPU, not per wall second
+        result["cpu_us_per_action"] = (_cpu_s(procs) - cpu_s) / answered * 1e6 if answered else float("nan")
         result["rss_mb"] = _rss_mb(procs)
         result["max_rate_hz"] = robots * _highest_rate(fleet, rate_hz, result["late_fraction"] < LATE_LIMIT,
                                                        min(seconds, 2.0))
@@ -205,5 +219,5 @@ def print_bench_fleet(r: dict) -> None:
     for setup in ("fleet", "single"):
         print(f"  {setup:6}  round trip p50 {r[f'{setup}_rtt_p50_us']:7.0f} us  p99 {r[f'{setup}_rtt_p99_us']:7.0f} us  "
               f"late {100 * r[f'{setup}_late_fraction']:6.2f} %  {r[f'{setup}_actions_per_s']:6.0f} actions/s  "
-              f"RSS {r[f'{setup}_rss_mb']:6.0f} MB  sustains {r[f'{setup}_max_rate_hz']:6.0f} obs/s in all")
+              f"RSS {r[f'{setup}_rss_mb']:6.0f} MB  CPU {r[f'{setup}_cpu_us_per_action']:5.0f} us/action  sustains {r[f'{setup}_max_rate_hz']:6.0f} obs/s in all")
     print(json.dumps(r))

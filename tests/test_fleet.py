@@ -147,7 +147,8 @@ def test_bench_ros_compares_a_fleet_node_with_single_robot_nodes(ros, node_model
                    "--seconds", "1", timeout=300)
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     for setup in ("fleet", "single"):
-        for key in ("rtt_p50_us", "rtt_p99_us", "late_fraction", "max_rate_hz", "rss_mb", "actions_per_s"):
+        for key in ("rtt_p50_us", "rtt_p99_us", "late_fraction", "max_rate_hz", "rss_mb", "actions_per_s",
+                    "cpu_us_per_action"):
             assert np.isfinite(result[f"{setup}_{key}"]), (setup, key, result)
         # one action per observation: 2 robots x 20 Hz at most (a little slack for the window's edges),
         # and on a loaded machine still a good share of it
@@ -181,3 +182,23 @@ def test_the_highest_rate_is_searched_up_from_a_rate_that_holds_and_down_from_on
     assert _highest_rate(_CapacityOf(0.1), 50.0, holds=False, seconds=1.0) == 0.0
     capped = _CapacityOf(10 * MAX_RATE_HZ)  # the ramp's ceiling has no bracket to refine
     assert _highest_rate(capped, 50.0, holds=True, seconds=1.0) == MAX_RATE_HZ and capped.tried[-1] == MAX_RATE_HZ
+
+
+def test_the_cpu_time_of_a_serving_process_is_read_from_its_proc_stat():
+    import subprocess
+    import sys
+
+    from dmgdp_tools.bench_fleet import _cpu_s
+
+    # a child that burns CPU, says how much its process has used, and waits; the parent must read the same
+    burn = ("import sys, time\nend = time.process_time() + 0.3\nwhile time.process_time() < end: pass\n"
+            "print(time.process_time(), flush=True)\nsys.stdin.read()")
+    proc = subprocess.Popen([sys.executable, "-c", burn], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        used = float(proc.stdout.readline())
+        assert used >= 0.3
+        assert abs(_cpu_s([proc]) - used) < 0.03  # the clock tick's resolution, and a little
+        assert abs(_cpu_s([proc, proc]) - 2 * used) < 0.06  # summed over the processes
+    finally:
+        proc.stdin.close()
+        proc.wait(timeout=10)

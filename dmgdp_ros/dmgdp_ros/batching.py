@@ -65,9 +65,11 @@ class Batching:
             requests = [(r.latest, r.latest_stamp, r.latest_sequence) for r in robots]
         if not robots:
             return
+        # one robot (every event-mode inference of a natively served model): a view, not np.stack's copy
+        observations = requests[0][0][None] if len(requests) == 1 else np.stack([obs for obs, _, _ in requests])
         start, start_cpu = time.perf_counter(), time.thread_time()
         try:
-            out = runtime.act_streams([r.stream for r in robots], np.stack([obs for obs, _, _ in requests]))
+            out = runtime.act_streams([r.stream for r in robots], observations)
         except Exception as exc:  # onnxruntime's own types, or anything else: the robots get the safe action
             for robot in robots:
                 robot.inference_failed()
