@@ -6,8 +6,8 @@ a new observation if its previous one has been answered; a tick that finds it st
 (the robot then waits, so that every action answers exactly one observation and its round trip is
 exact). The robots' ticks are staggered evenly over the period, as unsynchronised robots are. The
 figures: per-robot round trip p50 / p99, the late fraction, actions per second, the serving
-processes' resident memory and CPU time per action (all their threads, user and system), and the highest total rate each set-up sustains (per-robot rates
-doubled from R while fewer than 0.1 % of the ticks are late, or halved from R until they are, then the
+processes' resident memory and CPU time per action (all their threads, user and system), and the
+highest total rate each set-up sustains (per-robot rates doubled from R while fewer than 0.1 % of the ticks are late, or halved from R until they are, then the
 bracket between the last rate that held and its double bisected three times), each set-up measured
 after WARM_UP_S at R.
 """
@@ -120,24 +120,31 @@ def _rss_mb(procs: list[subprocess.Popen]) -> float:
     return total_kb / 1024.0
 
 
-def _cpu_s(procs: list[subprocess.Popen]) -> float:
+def cpu_s(pids: list[int]) -> float:
     """The processes' CPU time so far (every thread, user and system), in seconds."""
     ticks = 0
-    for proc in procs:
+    for pid in pids:
         # the fields after the command name, which may itself hold spaces and parentheses
-        fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
         ticks += int(fields[11]) + int(fields[12])  # utime, stime
     return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def run_costed(fleet: _Fleet, procs: list[subprocess.Popen], rate_hz: float, seconds: float) -> dict:
+    """`fleet.run`'s figures, and what serving one observation cost the serving processes: CPU time per
+    action (per CPU, not per wall second)."""
+    pids = [proc.pid for proc in procs]
+    before = cpu_s(pids)
+    result = fleet.run(rate_hz, seconds)
+    answered = result["actions_per_s"] * seconds
+    result["cpu_us_per_action"] = (cpu_s(pids) - before) / answered * 1e6 if answered else float("nan")
+    return result
 
 
 def _measure(fleet: _Fleet, procs: list[subprocess.Popen], robots: int, rate_hz: float, seconds: float) -> dict:
     fleet.wait_for_peers()
     with fleet.measured(rate_hz):
-        cpu_s = _cpu_s(procs)
-        result = fleet.run(rate_hz, seconds)
-        answered = result["actions_per_s"] * seconds
-        # what serving one observation costs the machine: per CPU, not per wall second
-        result["cpu_us_per_action"] = (_cpu_s(procs) - cpu_s) / answered * 1e6 if answered else float("nan")
+        result = run_costed(fleet, procs, rate_hz, seconds)
         result["rss_mb"] = _rss_mb(procs)
         result["max_rate_hz"] = robots * _highest_rate(fleet, rate_hz, result["late_fraction"] < LATE_LIMIT,
                                                        min(seconds, 2.0))

@@ -188,7 +188,7 @@ def test_the_cpu_time_of_a_serving_process_is_read_from_its_proc_stat():
     import subprocess
     import sys
 
-    from dmgdp_tools.bench_fleet import _cpu_s
+    from dmgdp_tools.bench_fleet import cpu_s
 
     # a child that burns CPU, says how much its process has used, and waits; the parent must read the same
     burn = ("import sys, time\nend = time.process_time() + 0.3\nwhile time.process_time() < end: pass\n"
@@ -197,8 +197,8 @@ def test_the_cpu_time_of_a_serving_process_is_read_from_its_proc_stat():
     try:
         used = float(proc.stdout.readline())
         assert used >= 0.3
-        assert abs(_cpu_s([proc]) - used) < 0.03  # the clock tick's resolution, and a little
-        assert abs(_cpu_s([proc, proc]) - 2 * used) < 0.06  # summed over the processes
+        assert abs(cpu_s([proc.pid]) - used) < 0.03  # the clock tick's resolution, and a little
+        assert abs(cpu_s([proc.pid, proc.pid]) - 2 * used) < 0.06  # summed over the processes
     finally:
         proc.stdin.close()
         proc.wait(timeout=10)

@@ -17,7 +17,7 @@ from dmgdp_runtime.dds import make_executor
 from dmgdp_runtime.node_params import ros_args
 from dmgdp_runtime.processes import loopback_ros_env, stop_process
 from dmgdp_runtime.runtime import PolicyRuntime
-from dmgdp_tools.bench_fleet import QOS, _cpu_s, _Fleet
+from dmgdp_tools.bench_fleet import QOS, _Fleet, run_costed
 
 MODEL = "models/halfcheetah-medium-dmgdp-onestep.onnx"
 NAMES = [f"r{i}" for i in range(8)]
@@ -55,13 +55,10 @@ def main() -> None:
                 try:
                     fleet.wait_for_peers()
                     with fleet.measured(RATE_HZ):
-                        cpu_s = _cpu_s([proc])
-                        figures = fleet.run(RATE_HZ, SECONDS)
-                        used = _cpu_s([proc]) - cpu_s
+                        figures = run_costed(fleet, [proc], RATE_HZ, SECONDS)
                 finally:
                     stop_process(proc)
-                per_action = used / (figures["actions_per_s"] * SECONDS) * 1e6
-                print(f"  round {round_ + 1}, {name:18s} {per_action:5.0f} us/action  "
+                print(f"  round {round_ + 1}, {name:18s} {figures['cpu_us_per_action']:5.0f} us/action  "
                       f"({figures['actions_per_s']:.0f} actions/s, round trip p50 {figures['rtt_p50_us']:.0f} us, "
                       f"late {100 * figures['late_fraction']:.2f} %)")
     finally:
