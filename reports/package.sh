@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Copy a sweep's state from runs/sweeps/NAME into reports/NAME: each finished trial's files into
 # sweep/runs/, each unfinished one with its last checkpoint into in-flight/ (a session's runs/ does not
-# outlive it), then write the report again with the report's notes.md. A finished chain trial keeps its
-# checkpoint.pt too: it is the teacher `dmgdp distill --set distill_sampler=served` needs in a later session.
+# outlive it), then write the report again with the report's notes.md. A finished trial keeps its
+# checkpoint.pt too: a chain's is the teacher `dmgdp distill --set distill_sampler=served` needs in a
+# later session, and any trial's is what a report's later scoring rule evaluates.
 # Run from the repository root: bash reports/package.sh NAME   (e.g. dmgdp-vs-dql)
 # Resume the in-flight trials in a later session with:
 #   mkdir -p runs/sweeps/NAME && cp -r reports/NAME/sweep/* runs/sweeps/NAME/ \
@@ -20,7 +21,7 @@ for trial in "$src"/runs/*/; do
     if grep -q '"done": true' "$trial/result.json" 2>/dev/null; then
         mkdir -p "$dst/sweep/runs/$trial_name"
         cp "$trial"/{config.json,metrics.csv,eval.csv,result.json} "$dst/sweep/runs/$trial_name/"
-        if grep -q '"actor": "chain"' "$trial/config.json" && [ -f "$trial/checkpoint.pt" ]; then
+        if [ -f "$trial/checkpoint.pt" ]; then
             cp "$trial/checkpoint.pt" "$dst/sweep/runs/$trial_name/"
         fi
         if [ -d "$dst/in-flight/$trial_name" ]; then
