@@ -9,7 +9,9 @@ export MINARI_DATASETS_PATH ?= $(DATASETS)
 # the 2 cores (two 1-thread jobs do more work than one 2-thread job; README, "Training speed and bf16").
 export OMP_NUM_THREADS ?= 1
 
-MODEL ?= models/halfcheetah-medium-dmgdp.onnx
+# The one-step student of the DMGDP chain as served: the chain's score at one network pass
+# (models/halfcheetah-medium.md); MODEL=models/halfcheetah-medium-dmgdp.onnx serves the chain.
+MODEL ?= models/halfcheetah-medium-dmgdp-served.onnx
 
 .PHONY: setup demo toy test test-fast bench lock clean
 
@@ -30,7 +32,7 @@ lock: $(STAMP)
 	  echo "# make installs with it as constraints (pip -c); regenerate after a dependency change: make lock"; \
 	  $(PYTHON) -m pip freeze --exclude-editable; } > requirements.lock
 
-# The shipped DMGDP model served by the ROS 2 node, driving MuJoCo HalfCheetah over topics.
+# The shipped model served by the ROS 2 node, driving MuJoCo HalfCheetah over topics.
 demo: $(STAMP)
 	$(VENV)/bin/dmgdp closed-loop --model $(MODEL) --env HalfCheetah-v5 --episodes 3 --mode lockstep --seed 0
 

@@ -5,8 +5,11 @@
 #
 #   bash models/retrain.sh dmgdp          # or dql; about 5.5 h (dmgdp) of one AVX2 EPYC core
 #   bash models/retrain.sh dmgdp-onestep  # the one-step student (actor=onestep, K = 1), about 2.5 h
-#   bash models/retrain.sh dmgdp-served   # the student of the dmgdp chain as served (dmgdp distill
-#                                         # --set distill_sampler=served), after the chain's own recipe
+#   bash models/retrain.sh dmgdp-served   # make demo's model: the student of the dmgdp chain as served
+#                                         # (dmgdp distill --set distill_sampler=served), after the chain's
+#                                         # own recipe; about 1 h once the chain is there (its run folder,
+#                                         # checkpoint included, is reports/onestep-serving/teacher-hc-medium-dmgdp:
+#                                         # copy it to runs/hc-medium-dmgdp to skip the chain)
 #
 # STEPS, RUN_ROOT and MODELS override the length (>= 100000 for a shipped model), where the run
 # folder goes and where the model is written; THREADS=2 trains a lone run 1.3-1.7x faster on two

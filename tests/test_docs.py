@@ -64,3 +64,21 @@ def test_the_readme_is_short_and_no_source_file_is_long():
                                                   "dmgdp_ros", "sim_bridge")
             for p in (ROOT / pkg).rglob("*.py") if len(p.read_text().splitlines()) > 450]
     assert not long, f"over 450 lines: {long}"
+
+
+def test_the_model_card_pins_every_shipped_model_and_the_demo_serves_one_of_them():
+    """Each file in models/ has its sha256 in the model card (a re-export without a card update fails
+    here), and the Makefile's demo model and the node's example parameters name shipped files."""
+    import hashlib
+
+    import yaml
+
+    card = (ROOT / "models" / "halfcheetah-medium.md").read_text()
+    unlisted = [p.name for p in sorted((ROOT / "models").glob("*.onnx"))
+                if hashlib.sha256(p.read_bytes()).hexdigest() not in card]
+    assert not unlisted, f"model files whose sha256 the model card does not give: {unlisted}"
+    demo = re.search(r"^MODEL \?= (\S+)$", (ROOT / "Makefile").read_text(), re.M).group(1)
+    params = yaml.safe_load((ROOT / "dmgdp_ros" / "config" / "policy_node.yaml").read_text())["/**"]["ros__parameters"]
+    for path in (demo, params["model_path"]):
+        assert (ROOT / path).is_file(), path
+        assert f"`{path.removeprefix('models/')}`" in card, f"{path} is served but the model card does not describe it"
