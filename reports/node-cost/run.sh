@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# The policy node's own cost per message and what it serves at 1 kHz and as a fleet, the shipped
-# one-step model, one run on one machine (a quiet one: nothing else CPU-bound beside it):
+# The policy node's own cost per message and what it serves at 1 kHz and as a fleet, a shipped
+# one-step model (MODEL; default the one `make demo` serves), one run on one machine (a quiet one:
+# nothing else CPU-bound beside it):
 #   bash reports/node-cost/run.sh > reports/node-cost/figures-N.txt 2>&1
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 d=.venv/bin/dmgdp
-onestep=models/halfcheetah-medium-dmgdp-onestep.onnx
+onestep=${MODEL:-models/halfcheetah-medium-dmgdp-served.onnx}
+echo "# model: $onestep"
 echo "# $(date -u +%FT%TZ) $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2) ($(nproc --all) cores);" \
      "flags: $(grep -o -w 'avx512_bf16\|amx_bf16\|avx512_vnni' /proc/cpuinfo | sort -u | tr '\n' ' ')"
 echo "# load: $(cut -d' ' -f1-3 /proc/loadavg)"
