@@ -69,12 +69,15 @@ def test_tiny_sweep_runs_on_ray_survives_a_killed_driver_and_reports(datasets_ro
     config.write_text(yaml.safe_dump(TINY))
     out = tmp_path / "sweep"
     env = dict(os.environ, MINARI_DATASETS_PATH=str(datasets_root), OMP_NUM_THREADS="1")
-    driver = subprocess.Popen([*DMGDP, "sweep", str(config), "--sweep-dir", str(out)], cwd=ROOT, env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    log = tmp_path / "driver.log"
+    with log.open("w") as sink:
+        driver = subprocess.Popen([*DMGDP, "sweep", str(config), "--sweep-dir", str(out)], cwd=ROOT, env=env,
+                                  stdout=sink, stderr=subprocess.STDOUT, start_new_session=True)
     checkpoints = lambda: list((out / "runs").glob("*/checkpoint.pt"))  # noqa: E731
     deadline = time.monotonic() + 300
     while not checkpoints():
-        assert driver.poll() is None and time.monotonic() < deadline, "no trial checkpointed"
+        assert driver.poll() is None and time.monotonic() < deadline, \
+            f"no trial checkpointed (driver exit {driver.poll()}):\n{log.read_text()[-3000:]}"
         time.sleep(0.2)
     # the driver, its local Ray cluster and the trial workers die at once, as on a lost machine
     subprocess.run(["pkill", "-KILL", "-s", str(driver.pid)])
