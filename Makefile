@@ -9,9 +9,11 @@ export MINARI_DATASETS_PATH ?= $(DATASETS)
 # the 2 cores (two 1-thread jobs do more work than one 2-thread job; README, "Training speed and bf16").
 export OMP_NUM_THREADS ?= 1
 
-# The one-step student of the DMGDP chain as served: the chain's score at one network pass
-# (models/halfcheetah-medium.md); MODEL=models/halfcheetah-medium-dmgdp.onnx serves the chain.
-MODEL ?= models/halfcheetah-medium-dmgdp-served.onnx
+# The one-step student of the DMGDP chain as served, its weights stored as fp16: the chain's score at
+# one network pass (models/halfcheetah-medium.md); MODEL=models/halfcheetah-medium-dmgdp.onnx serves the
+# chain. SOURCE_MODEL is the fp32 file it was made from (`dmgdp quantize` reads fp32 models only).
+MODEL ?= models/halfcheetah-medium-dmgdp-served-fp16.onnx
+SOURCE_MODEL ?= models/halfcheetah-medium-dmgdp-served.onnx
 
 .PHONY: setup demo toy test test-fast bench lock clean
 
@@ -56,8 +58,8 @@ bench: $(STAMP)
 	$(VENV)/bin/dmgdp bench train-step --algo dmgdp --obs-dim 17 --act-dim 6 --batch 256 --actor-update both
 	$(VENV)/bin/dmgdp bench train-step --algo dql --obs-dim 17 --act-dim 6 --batch 256 --actor-update both
 	$(VENV)/bin/dmgdp bench train-step --algo dql --obs-dim 17 --act-dim 6 --batch 256 --precision fp32 --compile both
-	$(VENV)/bin/dmgdp quantize $(MODEL) --out runs/bench/int8.onnx --skip-check
-	$(VENV)/bin/dmgdp bench inference --model $(MODEL) --model runs/bench/int8.onnx
+	$(VENV)/bin/dmgdp quantize $(SOURCE_MODEL) --out runs/bench/int8.onnx --skip-check
+	$(VENV)/bin/dmgdp bench inference --model $(MODEL) --model $(SOURCE_MODEL) --model runs/bench/int8.onnx
 	$(VENV)/bin/dmgdp bench inference --model $(MODEL) --profile
 	$(VENV)/bin/dmgdp bench inference --model models/halfcheetah-medium-dmgdp-onestep.onnx --backend native --backend onnxruntime
 	$(VENV)/bin/dmgdp bench ros --model $(MODEL)

@@ -85,12 +85,13 @@ META_ACTION_JOINT_NAMES = "dmgdp.action_joint_names"
 # observation, concatenated in this order (dmgdp_core/goals.py); absent for a flat observation.
 META_OBSERVATION_PARTS = "dmgdp.observation_parts"
 OBS_BOUNDS_MARGIN = 3.0
-# The arithmetic of the graph's matrix products: "fp32" (as exported; also when the key is absent) or
-# "int8" (`dmgdp quantize`: static, calibrated on the training data). Quantized models also name
-# the sha256 of the fp32 model they were made from.
+# The arithmetic of the graph's matrix products: "fp32" (as exported; also when the key is absent),
+# "int8" (`dmgdp quantize`: static, calibrated on the training data) or "fp16" (`dmgdp quantize
+# --precision fp16`: fp16 weights, fp32 arithmetic). Quantized models also name the sha256 of the fp32
+# model they were made from.
 META_PRECISION = "dmgdp.precision"
 META_SOURCE_MODEL_SHA256 = "dmgdp.source_model_sha256"
-PRECISIONS = ("fp32", "int8")
+PRECISIONS = ("fp32", "int8", "fp16")
 
 REQUIRED_META = (META_CONTRACT_VERSION, META_OBS_DIM, META_ACT_DIM, META_ACTION_LOW, META_ACTION_HIGH,
                  META_N_TIMESTEPS, META_CANDIDATES, META_ALGO, META_DATASET_ID, META_CHECKPOINT_SHA256,

@@ -27,10 +27,11 @@ FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
 # graph.c's operation codes and record layout
 BINARY = {"Add": 1, "Sub": 2, "Mul": 3, "Div": 4, "Min": 5, "Max": 6}
 UNARY = {"Exp": 10, "Sigmoid": 11, "Tanh": 12, "Relu": 13, "LeakyRelu": 14, "Softplus": 15, "Neg": 18, "Sqrt": 19}
-OP_CLIP, OP_COPY, OP_GEMV = 16, 17, 30
+OP_CLIP, OP_COPY, OP_GEMV, OP_GEMV16 = 16, 17, 30, 31
 REDUCE = {"ReduceSum": 40, "ReduceSumSquare": 41, "ReduceMax": 42, "ReduceMin": 43}
 ALIASES = ("Identity", "Reshape", "Squeeze", "Unsqueeze", "Flatten")
 OP_INTS, OP_FLOATS = 9, 2
+FLOAT = 1  # TensorProto.FLOAT
 IO_FIELDS = ("obs", "noise", "prev_obs", "prev_act", "action", "q", "ood", "obs_low", "obs_high",
              "act_low", "act_high", "act_mid", "obs_dim", "act_dim", "has_bounds")
 OUT_OF_BOUNDS_MODES = {"reject": 0, "clip": 1, "allow": 2}
@@ -38,12 +39,21 @@ NON_FINITE, OUT_OF_BOUNDS, NON_FINITE_ACTION, OUTSIDE = 1, 2, 3, 4  # graph.c's 
 
 
 def blocked(w: np.ndarray) -> np.ndarray:
-    """W [n, m] in graph.c's gemv order: its runs of 64 columns, then of 8, then the rest, each run
-    stored row after row (flat float32)."""
+    """W [n, m] in graph.c's gemv order: its runs of 64 columns, then one of the whole eights left, then
+    the rest, each run stored row after row (flat, in w's own float type)."""
     n, m = w.shape
-    edges = list(range(0, m - m % 64, 64)) + list(range(m - m % 64, m - m % 8, 8)) + [m - m % 8, m]
+    edges = list(range(0, m - m % 64 + 1, 64)) + [m - m % 8, m]
     runs = [w[:, a:b] for a, b in zip(edges[:-1], edges[1:]) if b > a]
-    return np.concatenate([np.ascontiguousarray(r).ravel() for r in runs]).astype(np.float32)
+    return np.concatenate([np.ascontiguousarray(r).ravel() for r in runs])
+
+
+def packed_halves(w16: np.ndarray) -> np.ndarray:
+    """fp16 weights in gemv order as the float32 words of the arena that hold them, two to a word (their
+    bits, never their values: graph.c reads them back as halves)."""
+    flat = blocked(w16).astype(np.float16)
+    if flat.size % 2:
+        flat = np.append(flat, np.float16(0))
+    return flat.view(np.float32)
 
 
 class Unsupported(ValueError):
@@ -72,6 +82,7 @@ class _Planner:
         self.size = 0
         self.values: dict[str, tuple[int, tuple[int, ...]]] = {}
         self.constants: dict[str, np.ndarray] = {}
+        self.halves: dict[str, np.ndarray] = {}  # float constants cast up from fp16: a product reads them as stored
         self.ops: list[tuple[list[int], list[float]]] = []
         for name, shape in input_shapes.items():
             self.values[name] = (self._alloc(int(np.prod(shape))), shape)
@@ -141,6 +152,8 @@ class _Planner:
             self._concat(node)
         elif op == "Split":
             self._split(node)
+        elif op == "Cast":
+            self._cast(node)
         elif op in ("Gemm", "MatMul"):
             self._gemv(node)
         elif op in REDUCE:
@@ -170,6 +183,20 @@ class _Planner:
         for (offset, _), sb in zip(operands[1:], strides[1:]):
             self.emit(code, out, first, offset, n=size, sa=sa, sb=sb)
             first, sa = out, 1
+
+    def _cast(self, node: Node) -> None:
+        """Cast to float: of a constant, folded here (fp16 weights, `dmgdp quantize --precision fp16`, stay
+        fp16 for the products that read them); of a computed value, nothing (the arena holds floats)."""
+        if int(node.attributes.get("to", 0)) != FLOAT:
+            raise Unsupported(f"Cast to data type {node.attributes.get('to')}")
+        name, out = node.inputs[0], node.outputs[0]
+        if name in self.values or name not in self.constants:
+            self.values[out] = self.value(name)
+            return
+        array = self.constants[name]
+        self.constants[out] = array.astype(np.float32)
+        if array.dtype == np.float16:
+            self.halves[out] = array
 
     def _alias_shape(self, node: Node, shape: tuple[int, ...]) -> tuple[int, ...]:
         op, size = node.op_type, int(np.prod(shape))
@@ -243,13 +270,15 @@ class _Planner:
         if len(x_shape) != 2 or x_shape[0] != 1:
             raise Unsupported(f"{node.op_type} of an input of shape {list(x_shape)}")
         w = np.asarray(self.constant(node.inputs[1], f"{node.op_type}'s weight"), np.float32)
+        half = self.halves.get(node.inputs[1])
         attrs = node.attributes
         if node.op_type == "Gemm":
             if int(attrs.get("transA", 0)):
                 raise Unsupported("Gemm with transA")
             if int(attrs.get("transB", 0)):
-                w = w.T
-            w = w * np.float32(attrs.get("alpha", 1.0))
+                w, half = w.T, None if half is None else half.T
+            if float(attrs.get("alpha", 1.0)) != 1.0:  # scaled weights are no longer the stored halves
+                w, half = w * np.float32(attrs["alpha"]), None
         if w.ndim != 2 or w.shape[0] != x_shape[1]:
             raise Unsupported(f"{node.op_type} of {list(x_shape)} by a weight of shape {list(w.shape)}")
         n, m = w.shape
@@ -259,9 +288,13 @@ class _Planner:
             if b.size not in (1, m):
                 raise Unsupported(f"Gemm's bias of shape {list(b.shape)} for {m} outputs")
             bias = self._alloc(m, np.broadcast_to(b.ravel(), (m,)))
-        weight = self._alloc(w.size, blocked(w))
+        if half is None:
+            code, weight = OP_GEMV, self._alloc(w.size, blocked(w).astype(np.float32))
+        else:
+            words = packed_halves(half)
+            code, weight = OP_GEMV16, self._alloc(words.size, words)
         out = self.new(node.outputs[0], (1, m))
-        self.emit(OP_GEMV, out, x_offset, weight, bias, n=n, m=m)
+        self.emit(code, out, x_offset, weight, bias, n=n, m=m)
 
     def _reduce(self, node: Node, code: int) -> None:
         offset, shape = self.value(node.inputs[0])
@@ -287,14 +320,14 @@ def _check_extents(ops: np.ndarray, io: np.ndarray, obs_dim: int, act_dim: int, 
 
     for k, (code, out, a, b, c, n, m, sa, sb) in enumerate(ops.tolist()):
         reads = n * sa if code < OP_GEMV else n
-        if code == OP_GEMV:
-            inside(b, n * m, f"operation {k}'s weight")
+        if code in (OP_GEMV, OP_GEMV16):
+            inside(b, n * m if code == OP_GEMV else (n * m + 1) // 2, f"operation {k}'s weight")
             if c >= 0:
                 inside(c, m, f"operation {k}'s bias")
         elif code in BINARY.values():
             inside(b, max(n * sb, 1), f"operation {k}'s second operand")
         inside(a, max(reads, 1), f"operation {k}'s input")
-        inside(out, m if code == OP_GEMV else (1 if code in REDUCE.values() else n), f"operation {k}'s output")
+        inside(out, m if code in (OP_GEMV, OP_GEMV16) else (1 if code in REDUCE.values() else n), f"operation {k}'s output")
     fields = dict(zip(IO_FIELDS, io.tolist()))
     for key, n in (("obs", obs_dim), ("noise", noise), ("prev_obs", obs_dim), ("prev_act", act_dim),
                    ("action", act_dim), ("q", 1), ("ood", 1), ("obs_low", obs_dim), ("obs_high", obs_dim),

@@ -17,7 +17,7 @@ class WireError(ValueError):
 
 
 # TensorProto.DataType values this reader decodes
-_DTYPES = {1: np.float32, 6: np.int32, 7: np.int64, 11: np.float64}
+_DTYPES = {1: np.float32, 6: np.int32, 7: np.int64, 10: np.float16, 11: np.float64}
 
 
 @dataclass
@@ -117,6 +117,8 @@ def _tensor(buf) -> tuple[str, np.ndarray]:
     np_type = np.dtype(_DTYPES[dtype]).newbyteorder("<")
     if raw is not None:
         array = np.frombuffer(raw, np_type)
+    elif dtype == 10:  # float16 outside raw_data: each value's bits in int32_data
+        array = np.asarray(ints, np.uint16).view(np.float16)
     else:
         array = np.asarray(floats if np_type.kind == "f" else ints, np_type)
     size = int(np.prod(dims)) if dims else 1

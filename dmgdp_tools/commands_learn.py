@@ -8,6 +8,7 @@ import json
 import sys
 
 from dmgdp_core.config import ACTOR_UPDATES, ALGORITHMS, PRECISIONS
+from dmgdp_runtime.contract import PRECISIONS as MODEL_PRECISIONS
 
 
 def _run_arguments(p, steps_default: int | None, steps_help: str) -> None:
@@ -163,13 +164,16 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _quantize_args(sub) -> None:
-    p = sub.add_parser("quantize", help="an exported fp32 model -> static int8 (calibrated on its training data), "
-                       "written only if its closed-loop score is within --tolerance of the fp32 model's")
+    p = sub.add_parser("quantize", help="an exported fp32 model -> static int8 (calibrated on its training data) or "
+                       "fp16 weights, written only if its closed-loop score is within --tolerance of the fp32 model's")
     p.add_argument("model", help="the fp32 .onnx model (its dataset must match the sha256 in its metadata)")
-    p.add_argument("--out", required=True, help="the int8 .onnx file to write (atomically)")
+    p.add_argument("--out", required=True, help="the quantized .onnx file to write (atomically)")
+    p.add_argument("--precision", default="int8", choices=[p for p in MODEL_PRECISIONS if p != "fp32"],
+                   help="int8: int8 products (onnxruntime serves them); fp16: fp16 weights, fp32 arithmetic "
+                   "(half the bytes per action for the native plan)")
     p.add_argument("--episodes", type=int, default=10, help="closed-loop episodes of each model")
     p.add_argument("--seed", type=int, default=0, help="episode k resets with seed + k, for both models")
-    p.add_argument("--skip-check", action="store_true", help="write the int8 model without the closed-loop check")
+    p.add_argument("--skip-check", action="store_true", help="write the model without the closed-loop check")
     p.add_argument("--tolerance", type=float, default=1.0, help="largest normalised-score gap that passes")
     p.add_argument("--critic", action="store_true", help="quantize the critics too (faster; their error moves the "
                    "choice among the K candidates)")
@@ -180,8 +184,8 @@ def _quantize(args: argparse.Namespace) -> int:
     from export.quantize import quantize_model
 
     r = quantize_model(args.model, args.out, episodes=args.episodes, seed=args.seed, tolerance=args.tolerance,
-                       critic=args.critic, check=not args.skip_check)
-    print(f"int8 against fp32 on the same inputs: max |action diff| {r['max_abs_action_diff']:.3g}, "
+                       critic=args.critic, check=not args.skip_check, precision=args.precision)
+    print(f"{r['precision']} against fp32 on the same inputs: max |action diff| {r['max_abs_action_diff']:.3g}, "
           f"mean {r['mean_abs_action_diff']:.3g} (action units)")
     if "passed" in r:
         print(f"closed loop, {r['episodes']} episodes from seed {r['seed']}: {r['measure']} {r['score']:.2f} "

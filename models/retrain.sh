@@ -5,8 +5,9 @@
 #
 #   bash models/retrain.sh dmgdp          # or dql; about 5.5 h (dmgdp) of one AVX2 EPYC core
 #   bash models/retrain.sh dmgdp-onestep  # the one-step student (actor=onestep, K = 1), about 2.5 h
-#   bash models/retrain.sh dmgdp-served   # make demo's model: the student of the dmgdp chain as served
-#                                         # (dmgdp distill --set distill_sampler=served), after the chain's
+#   bash models/retrain.sh dmgdp-served   # the student of the dmgdp chain as served (dmgdp distill
+#                                         # --set distill_sampler=served) and its fp16 form (make demo's
+#                                         # model, dmgdp quantize --precision fp16), after the chain's
 #                                         # own recipe; about 1 h once the chain is there (its run folder,
 #                                         # checkpoint included, is reports/onestep-serving/teacher-hc-medium-dmgdp:
 #                                         # copy it to runs/hc-medium-dmgdp to skip the chain)
@@ -47,4 +48,10 @@ mkdir -p "$(dirname "$model")"
 $dmgdp export "$run/checkpoint.pt" --out "$model" --verify  # the checkpoint's K; bounds and OOD calibration in
 $dmgdp eval "$model" --episodes 10 --seed 100 | tee "$run/eval-onnx.txt"
 $dmgdp bench ood --model "$model" --episodes 3 | tee "$run/bench-ood.txt"
+if [ "$name" = dmgdp-served ]; then  # fp16 weights: half the bytes per action, written if its score holds
+    $dmgdp quantize "$model" --out "${model%.onnx}-fp16.onnx" --precision fp16 --episodes 10 --seed 100 \
+        | tee "$run/quantize-fp16.txt"
+    $dmgdp eval "${model%.onnx}-fp16.onnx" --episodes 10 --seed 100 | tee "$run/eval-fp16.txt"
+    sha256sum "${model%.onnx}-fp16.onnx"
+fi
 sha256sum "$run/checkpoint.pt" "$model"

@@ -71,13 +71,23 @@ def test_the_model_card_pins_every_shipped_model_and_the_demo_serves_one_of_them
     here), and the Makefile's demo model and the node's example parameters name shipped files."""
     import hashlib
 
+    import onnx
     import yaml
+
+    from dmgdp_runtime import contract as C
 
     card = (ROOT / "models" / "halfcheetah-medium.md").read_text()
     unlisted = [p.name for p in sorted((ROOT / "models").glob("*.onnx"))
                 if hashlib.sha256(p.read_bytes()).hexdigest() not in card]
     assert not unlisted, f"model files whose sha256 the model card does not give: {unlisted}"
-    demo = re.search(r"^MODEL \?= (\S+)$", (ROOT / "Makefile").read_text(), re.M).group(1)
+    makefile = (ROOT / "Makefile").read_text()
+    demo = re.search(r"^MODEL \?= (\S+)$", makefile, re.M).group(1)
+    source = re.search(r"^SOURCE_MODEL \?= (\S+)$", makefile, re.M).group(1)  # what make bench quantizes
+    meta = {p.key: p.value for p in onnx.load(str(ROOT / demo)).metadata_props}
+    if meta.get(C.META_PRECISION, "fp32") != "fp32":
+        assert meta[C.META_SOURCE_MODEL_SHA256] == hashlib.sha256((ROOT / source).read_bytes()).hexdigest()
+    else:
+        assert source == demo
     params = yaml.safe_load((ROOT / "dmgdp_ros" / "config" / "policy_node.yaml").read_text())["/**"]["ros__parameters"]
     for path in (demo, params["model_path"]):
         assert (ROOT / path).is_file(), path

@@ -46,7 +46,7 @@ def _every_operator_graph(path: Path) -> None:
     nodes.append(helper.make_node("Split", [pair, const("halves", np.array([1, 1], np.int64))], ["p1", "p2"], axis=1))
     pair = node("Reshape", [node("Concat", ["p2", "p1"], "pswap", axis=1), const("flat", np.array([-1, 8], np.int64))], "pflat")
     h = node("Concat", ["z2", "z1", "xb", "xa", pair], "h", axis=1)  # 16 wide
-    h = node("Gemm", [h, const("w1", f(77, 16)), const("b1", f(77))], "g1", transB=1, alpha=0.5, beta=2.0)
+    h = node("Gemm", [h, const("w1", f(91, 16)), const("b1", f(91))], "g1", transB=1, alpha=0.5, beta=2.0)
     a = node("Tanh", [h], "t1")
     b = node("Softplus", [h], "sp")
     c = node("LeakyRelu", [h], "lr", alpha=0.2)
@@ -54,9 +54,9 @@ def _every_operator_graph(path: Path) -> None:
     e = node("Max", [c, node("Neg", [d], "ng")], "mx")
     e = node("Div", [e, node("Add", [node("Exp", [node("Relu", [d], "rl")], "ex"), const("one", np.float32(1.0))], "den")], "dv")
     e = node("Sigmoid", [e], "sg")
-    u = node("Unsqueeze", [e, const("ax2", np.array([2], np.int64))], "us")  # [b, 77, 1]
+    u = node("Unsqueeze", [e, const("ax2", np.array([2], np.int64))], "us")  # [b, 91, 1]
     e = node("Flatten", [u], "fl", axis=1)
-    y = node("MatMul", [e, const("w2", f(77, ACT))], "mm")
+    y = node("MatMul", [e, const("w2", f(91, ACT))], "mm")
     node("Clip", [y, const("lo", np.float32(-0.4)), const("hi", np.float32(0.6))], "action")
     q = node("ReduceSum", [e, const("ax1", np.array([1], np.int64))], "rs", keepdims=0)
     node("Identity", [node("Sub", [q, node("ReduceMax", [y, const("ax1b", np.array([1], np.int64))], "rmx", keepdims=0)], "qq")],
@@ -102,6 +102,88 @@ def test_each_operator_the_plan_lowers_computes_what_onnxruntime_computes(tmp_pa
         np.testing.assert_allclose(got[0], want[0][0], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(got[1], want[1][0], rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(got[2], want[2][0], rtol=1e-5, atol=1e-5)
+
+
+def _halved_every_operator_graph(path: Path) -> None:
+    """The every-operator graph with its weights stored as fp16 (`dmgdp quantize --precision fp16`), the
+    first product unscaled so that it reads halves too (91 outputs: a run of 64, one of three eights, three more)."""
+    from export.quantize import halve_weights
+
+    model = onnx.load(path)
+    gemm = next(n for n in model.graph.node if n.op_type == "Gemm")
+    for attr in gemm.attribute:
+        if attr.name == "alpha":
+            attr.f = 1.0
+    onnx.save(halve_weights(model, []), path)
+
+
+@pytest.mark.parametrize("f16c", [True, False], ids=["f16c", "portable"])
+def test_fp16_weights_are_read_as_stored_and_computed_in_fp32(f16c, tmp_path, monkeypatch):
+    if not f16c:  # the conversion a CPU without F16C runs, built here with F16C turned off
+        monkeypatch.setattr(NG, "FLAGS", [*NG.FLAGS, "-mno-f16c"])
+    fp32, fp16 = tmp_path / "ops.onnx", tmp_path / "ops-fp16.onnx"
+    _every_operator_graph(fp32)
+    fp16.write_bytes(fp32.read_bytes())
+    _halved_every_operator_graph(fp16)
+    plan = NG.NativeGraph(fp16, OBS, ACT, (1, 1, ACT), action_low=-np.ones(ACT), action_high=np.ones(ACT))
+    halves = plan.ops[plan.ops[:, 0] == NG.OP_GEMV16]
+    assert sorted(halves[:, 6].tolist()) == [ACT, 91]  # both products read fp16, none was widened
+    sessions = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (fp16, fp32)]
+    rng = np.random.default_rng(1)
+    apart = 0.0
+    for _ in range(20):
+        inputs = {C.OBSERVATION: rng.standard_normal((1, OBS)).astype(np.float32) * 3,
+                  C.NOISE: rng.standard_normal((1, 1, 1, ACT)).astype(np.float32),
+                  C.PREV_OBSERVATION: rng.standard_normal((1, OBS)).astype(np.float32),
+                  C.PREV_ACTION: rng.uniform(-1, 1, (1, ACT)).astype(np.float32)}
+        want, unrounded = (s.run(list(C.OUTPUTS), inputs) for s in sessions)
+        got = plan.run(*(inputs[name][0] for name in C.INPUTS))
+        for mine, theirs in zip(got, want):
+            np.testing.assert_allclose(mine, theirs[0], rtol=1e-5, atol=1e-6)
+        apart = max(apart, float(np.abs(want[1] - unrounded[1]).max()))
+    assert apart > 1e-4  # fp16 rounding moves the outputs: the plan matched the halves, not the fp32 source
+
+
+def test_each_fp16_weight_is_read_as_the_float_it_stores(tmp_path, monkeypatch):
+    """One-hot observations through two fp16 products give back their weights' rows exactly: every
+    class of half (subnormal, signed zero, normal, the largest finite) in each part of the product
+    (a run of 64 columns, the run of eights, the last few), by F16C and by the portable conversion."""
+    from export.quantize import halve_weights
+
+    edges = np.array([6e-8, -3e-6, 2.0 ** -14, 0.0, -0.0, 1.0, -1.5, 65504.0, -0.333, 1e-3], np.float32)
+    wide = np.resize(edges, (OBS, 91))  # each row the classes in another order
+    narrow = np.resize(edges[::-1], (OBS, ACT))
+    inits = [numpy_helper.from_array(wide, "wide"), numpy_helper.from_array(narrow, "narrow"),
+             numpy_helper.from_array(np.array([1], np.int64), "ax")]
+    nodes = [helper.make_node("MatMul", ["observation", "narrow"], ["action"]),
+             helper.make_node("MatMul", ["observation", "wide"], ["h"]),
+             helper.make_node("ReduceMax", ["h", "ax"], ["q_value"], keepdims=0),
+             helper.make_node("ReduceMin", ["h", "ax"], ["ood_score"], keepdims=0),
+             helper.make_node("Identity", ["noise"], ["unused_noise"])]
+    io = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["batch", d]) for n, d in
+          (("observation", OBS), ("prev_observation", OBS), ("prev_action", ACT))]
+    graph = helper.make_graph(nodes, "halves", [io[0], helper.make_tensor_value_info("noise", TensorProto.FLOAT, ["batch", 1, 1, ACT]),
+                                                 *io[1:]],
+                              [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", ACT]),
+                               helper.make_tensor_value_info("q_value", TensorProto.FLOAT, ["batch"]),
+                               helper.make_tensor_value_info("ood_score", TensorProto.FLOAT, ["batch"])], inits)
+    path = tmp_path / "halves.onnx"
+    onnx.save(halve_weights(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), []), path)
+    halved = {t.name: numpy_helper.to_array(t) for t in onnx.load(path).graph.initializer}
+    for flags in ([], ["-mno-f16c"]):
+        monkeypatch.setattr(NG, "FLAGS", [*NG.FLAGS[:1], "-march=native", *flags, "-fPIC", "-shared"])
+        plan = NG.NativeGraph(path, OBS, ACT, (1, 1, ACT), action_low=-np.ones(ACT), action_high=np.ones(ACT))
+        assert (plan.ops[:, 0] == NG.OP_GEMV16).sum() == 2
+        for i in range(OBS):
+            one_hot = np.eye(OBS, dtype=np.float32)[i]
+            action, q, ood = plan.run(one_hot, np.zeros((1, 1, ACT), np.float32), one_hot, np.zeros(ACT, np.float32))
+            np.testing.assert_array_equal(action, halved["narrow_fp16"][i].astype(np.float32))
+            row = halved["wide_fp16"][i].astype(np.float32)
+            assert (q, ood) == (row.max(), row.min())
+            plan.obs[:] = one_hot  # the product's output itself, every column
+            plan._run(*plan._serve_args[:4])
+            h = plan.arena[[op[1] for op in plan.ops.tolist() if op[0] == NG.OP_GEMV16 and op[6] == 91][0]:][:91]
+            np.testing.assert_array_equal(h, row)
 
 
 def _pair(model=ONESTEP, **kw):

@@ -1,5 +1,5 @@
-"""`dmgdp quantize`: static int8 models that keep the contract, compute each row of a batch on its own,
-and are written only after the closed-loop check against their fp32 source."""
+"""`dmgdp quantize`: static int8 and fp16-weight models that keep the contract, compute each row of a
+batch on its own, and are written only after the closed-loop check against their fp32 source."""
 
 import json
 
@@ -10,7 +10,7 @@ import pytest
 from dmgdp_runtime import contract as C
 from export.onnx_export import ExportError
 from export.ood_calibration import NODE_PREFIX
-from export.quantize import quantize_model
+from export.quantize import critic_products, quantize_model
 from dmgdp_runtime.runtime import PolicyRuntime
 from tests.helpers import run_cli
 
@@ -43,6 +43,42 @@ def test_an_int8_model_keeps_the_contract_and_says_its_precision_and_source(int8
     assert report["fp32_products"] == 8 and sum(n.op_type == "Gemm" for n in proto.graph.node) == 8 + 2
     # in action units, at most the action range (2 here): a candidate switch moves the action that far
     assert 0 < report["mean_abs_action_diff"] <= report["max_abs_action_diff"] <= 2.0 + 1e-6
+
+
+def test_an_fp16_model_stores_its_weights_as_halves_and_computes_like_its_source(hopper_model, datasets_root, tmp_path):
+    out = tmp_path / "hopper-fp16.onnx"
+    proc = run_cli("quantize", str(hopper_model), "--out", str(out), "--precision", "fp16", "--episodes", "2",
+                   env_root=datasets_root)
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    proto, source = onnx.load(str(out)), onnx.load(str(hopper_model))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert meta[C.META_PRECISION] == "fp16" and report["precision"] == "fp16"
+    halves = {t.name for t in proto.graph.initializer if t.data_type == onnx.TensorProto.FLOAT16}
+    casts = [n for n in proto.graph.node if n.op_type == "Cast"]
+    assert {n.input[0] for n in casts} == halves and len(proto.graph.node) == len(source.graph.node) + len(casts)
+    # every product reads a half but the critics' 8 and the OOD distances' 2, which stay fp32
+    weights = {n.input[1] for n in proto.graph.node if n.op_type in ("Gemm", "MatMul")}
+    assert len(weights - {n.output[0] for n in casts}) == report["fp32_products"] + 2 == 8 + 2
+    kept = set(critic_products(source, 11, 3))
+    assert not kept & {n.name for n in proto.graph.node if n.op_type in ("Gemm", "MatMul")
+                       and n.input[1] in {c.output[0] for c in casts}}
+    # the same graph as its source, each weight rounded: onnxruntime computes in fp32 on the rounded weights
+    assert 0 < report["max_abs_action_diff"] < 0.05 and report["passed"]
+    assert PolicyRuntime(out, seed=0).precision == "fp16"
+
+
+def test_the_critics_are_found_only_where_a_critic_chooses_among_candidates():
+    """A one-step actor's first layer is as wide as a critic's (obs + noise of the action's size): it is
+    not a critic, and a model serving one candidate has none."""
+    from pathlib import Path
+
+    models = Path(__file__).resolve().parents[1] / "models"
+    for name, want in (("halfcheetah-medium-dmgdp-served.onnx", 0), ("halfcheetah-medium-dmgdp-onestep.onnx", 0),
+                       ("halfcheetah-medium-dmgdp.onnx", 8)):
+        proto = onnx.load(str(models / name))
+        for i, node in enumerate(proto.graph.node):
+            node.name = node.name or f"{node.op_type.lower()}_n{i}"
+        assert len(critic_products(proto, 17, 6)) == want, name
 
 
 def test_each_row_of_an_int8_batch_depends_on_its_own_inputs_only(int8_model):

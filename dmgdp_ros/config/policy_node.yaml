@@ -3,7 +3,7 @@
 # /robot1/policy_node).
 /**:
   ros__parameters:
-    model_path: models/halfcheetah-medium-dmgdp-served.onnx
+    model_path: models/halfcheetah-medium-dmgdp-served-fp16.onnx
     model_sha256: ""                # when set, any other file is refused (start-up and reloads)
     robots: []                      # a fleet: one namespace per robot (relative topics go under it)
     batch_window_s: -1.0            # fleet, event mode: how long an observation waits to share a batch (-1: by the model)

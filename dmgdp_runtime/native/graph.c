@@ -9,6 +9,8 @@
  */
 #include <math.h>
 #include <stddef.h>
+#include <stdint.h>
+#include <string.h>
 
 /* exp over a vector: glibc's libmvec AVX2 variant where there is one (NaN in, NaN out; within 4 ulp),
  * eight lanes a call; elsewhere expf. Without -ffast-math gcc never calls libmvec by itself. */
@@ -29,7 +31,7 @@ static void exp_n(const float *a, float *out, int n) {
 enum {
     OP_ADD = 1, OP_SUB, OP_MUL, OP_DIV, OP_MIN, OP_MAX,             /* out = a (op) b, strides 0 or 1 */
     OP_EXP = 10, OP_SIGMOID, OP_TANH, OP_RELU, OP_LEAKYRELU, OP_SOFTPLUS, OP_CLIP, OP_COPY, OP_NEG, OP_SQRT,
-    OP_GEMV = 30,                                                      /* out[m] = bias + a[n] W[n, m] */
+    OP_GEMV = 30, OP_GEMV16,                         /* out[m] = bias + a[n] W[n, m], W fp32 or fp16 */
     OP_RSUM = 40, OP_RSUMSQ, OP_RMAX, OP_RMIN,                        /* out[0] = reduce a[n] */
 };
 
@@ -46,34 +48,93 @@ typedef float v8 __attribute__((vector_size(32)));
 static inline v8 load8(const float *p) { v8 v; __builtin_memcpy(&v, p, sizeof v); return v; }
 static inline void store8(float *p, v8 v) { __builtin_memcpy(p, &v, sizeof v); }
 
-static void gemv(const float *restrict x, const float *restrict w, const float *restrict bias,
-                 float *restrict out, int n, int m) {
-    /* W as the planner lays it out (native_graph.blocked): each run of 64 columns, then of 8, then the
-     * last few, stored row after row, so that every block streams through memory in order. 64 outputs
-     * at a time in eight accumulators (enough independent FMAs to hide their latency). */
+/* fp16 weights (IEEE binary16, read exactly as float): F16C's conversion where the CPU has it. They lie
+ * in the float arena two to a word, so they are read through memcpy or F16C's loads (no aliasing). */
+static inline float half_to_float(uint16_t h) {
+    const uint32_t sign = (uint32_t)(h & 0x8000u) << 16, exp = (h >> 10) & 0x1fu;
+    uint32_t man = h & 0x3ffu, bits;
+    if (exp == 0x1f) bits = sign | 0x7f800000u | (man << 13);       /* inf, NaN */
+    else if (exp) bits = sign | ((exp + 112u) << 23) | (man << 13);
+    else if (!man) bits = sign;
+    else {                                                           /* subnormal: man * 2^-24 */
+        uint32_t e = 113;
+        while (!(man & 0x400u)) { man <<= 1; --e; }
+        bits = sign | (e << 23) | ((man & 0x3ffu) << 13);
+    }
+    float f;
+    memcpy(&f, &bits, sizeof f);
+    return f;
+}
+#if defined(__F16C__)
+#include <immintrin.h>
+static inline v8 load8h(const uint16_t *p) { return (v8)_mm256_cvtph_ps(_mm_loadu_si128((const __m128i *)p)); }
+#else
+static inline v8 load8h(const uint16_t *p) {
+    uint16_t h[8];
+    memcpy(h, p, sizeof h);
+    v8 v;
+    for (int i = 0; i < 8; ++i) v[i] = half_to_float(h[i]);
+    return v;
+}
+#endif
+
+/* Weight i of a product's W, stored as fp32 or fp16 (half: a constant, so each caller gets its own copy). */
+static inline __attribute__((always_inline)) v8 wload8(const void *w, size_t i, int half) {
+    return half ? load8h((const uint16_t *)w + i) : load8((const float *)w + i);
+}
+static inline __attribute__((always_inline)) float wload1(const void *w, size_t i, int half) {
+    if (!half) return ((const float *)w)[i];
+    uint16_t h;
+    memcpy(&h, (const uint16_t *)w + i, sizeof h);
+    return half_to_float(h);
+}
+
+static inline __attribute__((always_inline)) void gemv_any(const float *restrict x, const void *restrict w,
+                                                          const float *restrict bias, float *restrict out,
+                                                          int n, int m, int half) {
+    /* W as the planner lays it out (native_graph.blocked): each run of 64 columns, then one run of the
+     * whole eights left (at most 56 columns), then the last few, each run stored row after row, so that
+     * every block streams through memory in order. A run's outputs sit in up to eight accumulators of
+     * eight (enough independent FMAs to hide their latency: one accumulator per run of 8 would wait on
+     * each FMA in turn). */
     int j0 = 0;
-    for (; j0 + 64 <= m; j0 += 64, w += (size_t)n * 64) {
+    size_t at = 0;  /* W's element where the current run starts */
+    for (; j0 + 64 <= m; j0 += 64, at += (size_t)n * 64) {
         v8 acc[8];
         for (int r = 0; r < 8; ++r) acc[r] = bias ? load8(bias + j0 + 8 * r) : (v8){0};
         for (int i = 0; i < n; ++i) {
             const v8 xi = (v8){0} + x[i];
-            for (int r = 0; r < 8; ++r) acc[r] += xi * load8(w + (size_t)i * 64 + 8 * r);
+            for (int r = 0; r < 8; ++r) acc[r] += xi * wload8(w, at + (size_t)i * 64 + 8 * r, half);
         }
         for (int r = 0; r < 8; ++r) store8(out + j0 + 8 * r, acc[r]);
     }
-    for (; j0 + 8 <= m; j0 += 8, w += (size_t)n * 8) {
-        v8 acc = bias ? load8(bias + j0) : (v8){0};
-        for (int i = 0; i < n; ++i) acc += ((v8){0} + x[i]) * load8(w + (size_t)i * 8);
-        store8(out + j0, acc);
+    const int nv = (m - j0) / 8;  /* < 8 */
+    if (nv > 0) {
+        v8 acc[8];
+        for (int r = 0; r < nv; ++r) acc[r] = bias ? load8(bias + j0 + 8 * r) : (v8){0};
+        for (int i = 0; i < n; ++i) {
+            const v8 xi = (v8){0} + x[i];
+            for (int r = 0; r < nv; ++r) acc[r] += xi * wload8(w, at + (size_t)i * 8 * nv + 8 * r, half);
+        }
+        for (int r = 0; r < nv; ++r) store8(out + j0 + 8 * r, acc[r]);
+        j0 += 8 * nv;
+        at += (size_t)n * 8 * nv;
     }
     const int rest = m - j0;  /* < 8 */
     if (rest > 0) {
         float acc[8];
         for (int j = 0; j < rest; ++j) acc[j] = bias ? bias[j0 + j] : 0.0f;
         for (int i = 0; i < n; ++i)
-            for (int j = 0; j < rest; ++j) acc[j] += x[i] * w[(size_t)i * rest + j];
+            for (int j = 0; j < rest; ++j) acc[j] += x[i] * wload1(w, at + (size_t)i * rest + j, half);
         for (int j = 0; j < rest; ++j) out[j0 + j] = acc[j];
     }
+}
+
+static void gemv(const float *x, const float *w, const float *bias, float *out, int n, int m) {
+    gemv_any(x, w, bias, out, n, m, 0);
+}
+static void gemv16(const float *x, const uint16_t *w, const float *bias, float *out, int n, int m) {
+    gemv_any(x, w, bias, out, n, m, 1);
 }
 
 void run_plan(float *arena, const int *ops, const float *params, int n_ops) {
@@ -101,6 +162,7 @@ void run_plan(float *arena, const int *ops, const float *params, int n_ops) {
         case OP_NEG: for (int i = 0; i < n; ++i) out[i] = -a[i]; break;
         case OP_SQRT: for (int i = 0; i < n; ++i) out[i] = sqrtf(a[i]); break;  /* NaN below 0, as ONNX's */
         case OP_GEMV: gemv(a, b, o[4] >= 0 ? arena + o[4] : NULL, out, n, o[6]); break;
+        case OP_GEMV16: gemv16(a, (const uint16_t *)b, o[4] >= 0 ? arena + o[4] : NULL, out, n, o[6]); break;
         case OP_RSUM: { float s = 0.0f; for (int i = 0; i < n; ++i) s += a[i]; out[0] = s; } break;
         case OP_RSUMSQ: { float s = 0.0f; for (int i = 0; i < n; ++i) s += a[i] * a[i]; out[0] = s; } break;
         case OP_RMAX: { float s = a[0]; for (int i = 1; i < n; ++i) s = fmax_nan(s, a[i]); out[0] = s; } break;
