@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 d=.venv/bin/dmgdp
-onestep=${MODEL:-models/halfcheetah-medium-dmgdp-served.onnx}
+onestep=${MODEL:-models/halfcheetah-medium-dmgdp-served-fp16.onnx}
 echo "# model: $onestep"
 echo "# $(date -u +%FT%TZ) $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2) ($(nproc --all) cores);" \
      "flags: $(grep -o -w 'avx512_bf16\|amx_bf16\|avx512_vnni' /proc/cpuinfo | sort -u | tr '\n' ' ')"
