@@ -41,6 +41,7 @@ from dmgdp_core.config import ALGORITHMS, TrainConfig
 SHIPPED = Path(__file__).parent / "sweeps"
 SESSIONS = "sessions.jsonl"
 DISTILL_OF = "distill_of"  # the variant key that makes a trial a student of another variant's trial
+TRIAL_ORDERS = ("datasets", "seeds")
 SOURCE_POLL_S = 30.0  # how often a worker looks whether a student's source trial, trained elsewhere, has finished
 
 
@@ -64,6 +65,10 @@ class SweepConfig:
     # label -> {algo, TrainConfig overrides}; `distill_of: LABEL` makes a variant the one-step student of
     # that (chain) variant's finished trial of the same dataset and seed (`dmgdp distill`, --sequential)
     variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # the order workers take the trials in: "datasets" (each dataset's seeds, then the next dataset) or
+    # "seeds" (one seed of every dataset, then the next seed: a row averaged over the datasets, as
+    # OGBench's tables average tasks, exists after one seed's trials)
+    order: str = "datasets"
 
     @classmethod
     def load(cls, path_or_name: str | os.PathLike) -> "SweepConfig":
@@ -88,6 +93,8 @@ class SweepConfig:
         return config
 
     def validate(self) -> None:
+        if self.order not in TRIAL_ORDERS:
+            raise ValueError(f"sweep {self.name}: order must be one of {list(TRIAL_ORDERS)}, got {self.order!r}")
         if self.algos and self.variants:
             raise ValueError(f"sweep {self.name}: give algos or variants, not both")
         for label, variant in self.variants.items():
@@ -113,13 +120,16 @@ class SweepConfig:
             raise ValueError(f"sweep {self.name}: needs datasets, algos or variants, seeds and steps > 0")
 
     def trials(self) -> list[dict[str, Any]]:
-        """Every grid point: dataset x seed x algo (or variant) x the `grid` hyperparameters. Seeds before
-        columns, so that workers taking the trials in order finish comparable pairs first."""
+        """Every grid point: dataset x seed x algo (or variant) x the `grid` hyperparameters (seed x dataset
+        x ... with order "seeds"). Seeds or datasets before columns, so that workers taking the trials in
+        order finish comparable pairs first."""
         keys = sorted(self.grid)
         columns = [(label, dict(v)) for label, v in self.variants.items()] or [(a, {"algo": a}) for a in self.algos]
+        outer = ((d, s) for d, s in itertools.product(self.datasets, self.seeds)) if self.order == "datasets" else \
+            ((d, s) for s, d in itertools.product(self.seeds, self.datasets))
         points = []
-        for dataset, seed, (label, variant), *values in itertools.product(
-                self.datasets, self.seeds, columns, *(self.grid[k] for k in keys)):
+        for (dataset, seed), (label, variant), *values in itertools.product(
+                list(outer), columns, *(self.grid[k] for k in keys)):
             overrides = {k: v for k, v in variant.items() if k != "algo"}
             points.append({"dataset": dataset, "algo": variant["algo"], "label": label, "variant": overrides, "seed": seed,
                            "hparams": dict(zip(keys, values))})

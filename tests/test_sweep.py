@@ -31,6 +31,13 @@ def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
     assert set(comparison.seeds).isdisjoint({0}), "the comparison reports on fresh seeds, not the tuning seed"
     # seeds before columns: a worker taking trials in order finishes (dmgdp, dql) pairs first
     assert [(p["seed"], p["algo"]) for p in comparison.trials()[:4]] == [(1, "dmgdp"), (1, "dql"), (2, "dmgdp"), (2, "dql")]
+    # OGBench's tables average tasks: one seed of every task comes before the next seed
+    ogbench = SweepConfig.load("ogbench-cpu-small").trials()
+    assert [(p["seed"], p["dataset"][-8:-3], p["label"]) for p in ogbench[2:5]] == [
+        (1, "task2", "bc"), (1, "task1", "dmgdp-onestep"), (1, "task1", "dql-onestep")]
+    assert {p["seed"] for p in ogbench[:15]} == {1} and len({p["dataset"] for p in ogbench[:15]}) == 5
+    two = SweepConfig(**{**TINY, "datasets": ["a", "b"], "seeds": [1, 2]}).trials()
+    assert [(p["dataset"], p["seed"]) for p in two[::2]] == [("a", 1), ("a", 2), ("b", 1), ("b", 2)]
     from dmgdp_tools.sweep import shipped_sweeps
 
     for name in shipped_sweeps():
@@ -45,7 +52,8 @@ def test_shipped_configs_load_and_bad_ones_are_refused(tmp_path):
     for bad, message in (({**TINY, "algos": ["sac"]}, "unknown algo"), ({**TINY, "grid": {"lr": [1]}}, "not a TrainConfig"),
                          ({**TINY, "epochs": 3}, "unknown keys"), ({**TINY, "variants": variants}, "not both"),
                          ({**TINY, "algos": [], "variants": {"x": {"gp_weight": 1.0}}}, "needs an algo"),
-                         ({**TINY, "algos": [], "variants": {"x": {"algo": "dql", "gp": 1.0}}}, "not a TrainConfig")):
+                         ({**TINY, "algos": [], "variants": {"x": {"algo": "dql", "gp": 1.0}}}, "not a TrainConfig"),
+                         ({**TINY, "order": "algos"}, "order must be one of")):
         path = tmp_path / "bad.yaml"
         path.write_text(yaml.safe_dump(bad))
         with pytest.raises(ValueError, match=message):

@@ -3,13 +3,15 @@
 # project's serving form (the one-step student, K = 1) beside `dql`'s student and diffusion BC (K = 1,
 # no critic to choose with). No tuning on OGBench for any of them: the students' beta are the ones
 # chosen on halfcheetah (onestep-tuning-cpu-small), every other setting the defaults. Task 2 (OGBench's
-# default task) first; success per task from OGBench's own `info["success"]`, 20 episodes per evaluation.
+# default task) first, then one seed of every task before the next seed (order: seeds); success per
+# task from OGBench's own `info["success"]`, 20 episodes per evaluation.
 #   dmgdp sweep ogbench-cpu-small --sequential     (one worker per free core; trials are claimed)
 name: ogbench-cpu-small
 datasets: [ogbench:cube-single-play-singletask-task2-v0, ogbench:cube-single-play-singletask-task1-v0,
            ogbench:cube-single-play-singletask-task3-v0, ogbench:cube-single-play-singletask-task4-v0,
            ogbench:cube-single-play-singletask-task5-v0]
 seeds: [1, 2, 3]
+order: seeds
 steps: 50000
 variants:
   dmgdp-onestep: {algo: dmgdp, actor: onestep, distill_weight: 1.0}
