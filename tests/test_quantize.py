@@ -67,6 +67,25 @@ def test_an_fp16_model_stores_its_weights_as_halves_and_computes_like_its_source
     assert PolicyRuntime(out, seed=0).precision == "fp16"
 
 
+def test_a_weight_beyond_fp16s_range_is_refused_by_name():
+    from onnx import TensorProto, helper, numpy_helper
+
+    from export.quantize import halve_weights
+
+    def model(largest: float):
+        w = np.full((3, 2), 0.5, np.float32)
+        w[1, 0] = largest
+        return helper.make_model(helper.make_graph(
+            [helper.make_node("MatMul", ["x", "w_big"], ["y"], name="layer")], "g",
+            [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3])],
+            [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2])], [numpy_helper.from_array(w, "w_big")]))
+
+    with pytest.raises(ExportError, match="w_big of layer holds values beyond fp16's range"):
+        halve_weights(model(1e5), [])  # fp16's largest finite value is 65504
+    halved = halve_weights(model(6e4), [])
+    assert [t.data_type for t in halved.graph.initializer] == [TensorProto.FLOAT16]
+
+
 def test_the_critics_are_found_only_where_a_critic_chooses_among_candidates():
     """A one-step actor's first layer is as wide as a critic's (obs + noise of the action's size): it is
     not a critic, and a model serving one candidate has none."""
