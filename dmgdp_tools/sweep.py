@@ -125,11 +125,12 @@ class SweepConfig:
         order finish comparable pairs first."""
         keys = sorted(self.grid)
         columns = [(label, dict(v)) for label, v in self.variants.items()] or [(a, {"algo": a}) for a in self.algos]
-        outer = ((d, s) for d, s in itertools.product(self.datasets, self.seeds)) if self.order == "datasets" else \
-            ((d, s) for s, d in itertools.product(self.seeds, self.datasets))
+        pairs = list(itertools.product(self.datasets, self.seeds))
+        if self.order == "seeds":
+            pairs = [(d, s) for s, d in itertools.product(self.seeds, self.datasets)]
         points = []
         for (dataset, seed), (label, variant), *values in itertools.product(
-                list(outer), columns, *(self.grid[k] for k in keys)):
+                pairs, columns, *(self.grid[k] for k in keys)):
             overrides = {k: v for k, v in variant.items() if k != "algo"}
             points.append({"dataset": dataset, "algo": variant["algo"], "label": label, "variant": overrides, "seed": seed,
                            "hparams": dict(zip(keys, values))})
