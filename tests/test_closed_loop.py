@@ -84,19 +84,29 @@ def test_realtime_mode_paces_steps_and_counts_missed_actions(hopper_model, tmp_p
 
 
 class FakePolicy:
-    """Answers every observation with a wrong-length action, a NaN action, then a valid one."""
+    """Answers every observation with a wrong-length action, a NaN action, then a valid one. An
+    observation that comes before its action publisher has matched the bridge's subscription (each
+    side of DDS discovers on its own) is answered once it has: an earlier answer would be lost."""
 
     def __init__(self, act_dim: int):
         self.node = rclpy.create_node("fake_policy")
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub = self.node.create_publisher(Float64MultiArray, "action", qos)
-        self.node.create_subscription(Float64MultiArray, "observation", self._answer, qos)
+        self.node.create_subscription(Float64MultiArray, "observation", self._observed, qos)
+        self.node.create_timer(0.01, self._answer)
         self.act_dim = act_dim
+        self.pending = 0
 
-    def _answer(self, _msg) -> None:
-        self.pub.publish(Float64MultiArray(data=[0.0] * (self.act_dim + 1)))
-        self.pub.publish(Float64MultiArray(data=[float("nan")] * self.act_dim))
-        self.pub.publish(Float64MultiArray(data=[0.1] * self.act_dim))
+    def _observed(self, _msg) -> None:
+        self.pending += 1
+        self._answer()
+
+    def _answer(self) -> None:
+        while self.pending and self.pub.get_subscription_count() > 0:
+            self.pending -= 1
+            self.pub.publish(Float64MultiArray(data=[0.0] * (self.act_dim + 1)))
+            self.pub.publish(Float64MultiArray(data=[float("nan")] * self.act_dim))
+            self.pub.publish(Float64MultiArray(data=[0.1] * self.act_dim))
 
 
 def test_the_bridge_rejects_malformed_actions_and_applies_only_valid_ones(tmp_path):
@@ -106,7 +116,7 @@ def test_the_bridge_rejects_malformed_actions_and_applies_only_valid_ones(tmp_pa
         fake = FakePolicy(act_dim=3)
         summary_path = tmp_path / "episodes.jsonl"
         bridge = NodeProcess("sim_bridge", params(env_id="Hopper-v5", episodes=1, max_episode_steps=20, seed=0,
-                                                  summary_path=summary_path, qos_depth=10),
+                                                  summary_path=summary_path, qos_depth=10, action_timeout_s=30.0),
                              tmp_path / "bridge.log")
         spin_until(fake.node, lambda: bridge.proc.poll() is not None, 120)
         assert bridge.proc.returncode == 0, bridge.log()
