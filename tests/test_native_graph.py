@@ -170,8 +170,9 @@ def test_each_fp16_weight_is_read_as_the_float_it_stores(tmp_path, monkeypatch):
     path = tmp_path / "halves.onnx"
     onnx.save(halve_weights(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), []), path)
     halved = {t.name: numpy_helper.to_array(t) for t in onnx.load(path).graph.initializer}
+    plain = list(NG.FLAGS)
     for flags in ([], ["-mno-f16c"]):
-        monkeypatch.setattr(NG, "FLAGS", [*NG.FLAGS[:1], "-march=native", *flags, "-fPIC", "-shared"])
+        monkeypatch.setattr(NG, "FLAGS", [*plain, *flags])
         plan = NG.NativeGraph(path, OBS, ACT, (1, 1, ACT), action_low=-np.ones(ACT), action_high=np.ones(ACT))
         assert (plan.ops[:, 0] == NG.OP_GEMV16).sum() == 2
         for i in range(OBS):
