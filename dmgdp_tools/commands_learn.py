@@ -8,7 +8,7 @@ import json
 import sys
 
 from dmgdp_core.config import ACTOR_UPDATES, ALGORITHMS, PRECISIONS
-from dmgdp_runtime.contract import PRECISIONS as MODEL_PRECISIONS
+from dmgdp_runtime.contract import QUANTIZED_PRECISIONS
 
 
 def _run_arguments(p, steps_default: int | None, steps_help: str) -> None:
@@ -168,7 +168,7 @@ def _quantize_args(sub) -> None:
                        "fp16 weights, written only if its closed-loop score is within --tolerance of the fp32 model's")
     p.add_argument("model", help="the fp32 .onnx model (its dataset must match the sha256 in its metadata)")
     p.add_argument("--out", required=True, help="the quantized .onnx file to write (atomically)")
-    p.add_argument("--precision", default="int8", choices=[p for p in MODEL_PRECISIONS if p != "fp32"],
+    p.add_argument("--precision", default="int8", choices=QUANTIZED_PRECISIONS,
                    help="int8: int8 products (onnxruntime serves them); fp16: fp16 weights, fp32 arithmetic "
                    "(half the bytes per action for the native plan)")
     p.add_argument("--episodes", type=int, default=10, help="closed-loop episodes of each model")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import tempfile
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +34,6 @@ from dmgdp_runtime.rollout import evaluate_model
 from dmgdp_runtime import contract as C
 from .onnx_export import ExportError, model_training_data, read_model
 from .ood_calibration import NODE_PREFIX, served_feeds
-
-
-QUANTIZED = tuple(p for p in C.PRECISIONS if p != "fp32")
 
 
 def critic_products(proto: onnx.ModelProto, obs_dim: int, act_dim: int) -> list[str]:
@@ -94,10 +92,7 @@ def halve_weights(proto: onnx.ModelProto, keep_fp32: list[str]) -> onnx.ModelPro
     model = onnx.ModelProto()
     model.CopyFrom(proto)
     inits = {t.name: t for t in model.graph.initializer}
-    uses: dict[str, int] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            uses[name] = uses.get(name, 0) + 1
+    uses = Counter(name for node in model.graph.node for name in node.input)
     casts = []
     for node in model.graph.node:
         name = node.input[1] if node.op_type in ("MatMul", "Gemm") and len(node.input) > 1 else ""
@@ -134,8 +129,8 @@ def quantize_model(model: str | Path, out: str | Path, episodes: int = 10, seed:
     """Write the int8 or fp16 form of an fp32 model (atomically) once its closed-loop score is within
     `tolerance` normalised points of the fp32 model's over the same `episodes` (unless not `check`).
     The critics stay fp32 unless `critic`, and the OOD score's distances always do."""
-    if precision not in QUANTIZED:
-        raise ValueError(f"precision must be one of {list(QUANTIZED)}, got {precision!r}")
+    if precision not in C.QUANTIZED_PRECISIONS:
+        raise ValueError(f"precision must be one of {list(C.QUANTIZED_PRECISIONS)}, got {precision!r}")
     if check and episodes < 1:
         raise ValueError(f"the closed-loop check needs at least one episode, got {episodes}")
     path = Path(model)

@@ -235,7 +235,7 @@ def _call(probe: Probe, srv_type, name: str, request, timeout_s: float = 30.0):
     first answer after a start can take many seconds, so the wait is generous (a hang still fails)."""
     client = probe.node.create_client(srv_type, name)
     try:
-        assert client.wait_for_service(timeout_sec=30.0), f"no service {name}"
+        assert client.wait_for_service(timeout_sec=timeout_s), f"no service {name}"
         future = client.call_async(request)
         rclpy.spin_until_future_complete(probe.node, future, timeout_sec=timeout_s)
         assert future.done(), f"{name} did not answer"
