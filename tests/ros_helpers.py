@@ -199,7 +199,10 @@ class Probe:
         return self._clients[key]
 
     def close(self) -> None:
-        self.node.destroy_node()
+        """Idempotent: a fixture may close a probe early and again at teardown."""
+        if self.node is not None:
+            self.node.destroy_node()
+            self.node = None
 
 
 def load_model(probe: Probe, path, sha256: str | None = None, node: str = "policy_node") -> tuple[bool, str]:

@@ -23,6 +23,11 @@ def fleet(ros, node_env, node_models, tmp_path):
     started = []
 
     def _start(**parameters):
+        # an earlier fleet's probes would still subscribe to /rN/action, and the new node's count of
+        # action subscribers would pass on them before it has matched the new probes
+        for _, probes in started:
+            for probe in probes.values():
+                probe.close()
         parameters.setdefault("qos_depth", 10)
         parameters.setdefault("observation_timeout_s", 60.0)
         parameters.setdefault("model_path", node_models["k4"])
