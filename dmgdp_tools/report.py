@@ -374,7 +374,7 @@ def _plot_diagnostics(out: Path, sweep_dir: Path, runs: list[dict], swept: set[s
     for dataset in sorted({r["dataset"] for r in runs}):
         dataset_runs = [r for r in runs if r["dataset"] == dataset]
         metrics = {r["name"]: _read_metrics(Path(sweep_dir) / "runs" / r["name"]) for r in dataset_runs}
-        if not any("grad/actor_bc_term" in m for m in metrics.values()):
+        if not any(key in m for m in metrics.values() for keys, _ in DIAGNOSTIC_PANELS for key in keys):
             continue  # runs from before the diagnostics existed
         names = sorted({column_name(r, swept) for r in dataset_runs})
         colours = {name: f"C{i % 10}" for i, name in enumerate(names)}
