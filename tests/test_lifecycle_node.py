@@ -19,9 +19,6 @@ OBS = np.linspace(-1.0, 1.0, 7)
 ZERO = [0.0, 0.0, 0.0]  # inside the tiny models' action bounds [-2,-1,0]..[2,1,1]
 
 
-transition, state = change_state, lifecycle_state
-
-
 @pytest.fixture
 def managed(ros, node_env, node_models, tmp_path):
     """A node started with autostart false, and a probe; the node is stopped by SIGTERM afterwards."""
@@ -35,19 +32,19 @@ def managed(ros, node_env, node_models, tmp_path):
 
 def test_it_serves_only_while_active_and_sends_the_safe_action_on_the_way_out(managed):
     node, probe = managed
-    assert state(probe) == State.PRIMARY_STATE_UNCONFIGURED
-    assert transition(probe, Transition.TRANSITION_CONFIGURE)
-    assert state(probe) == State.PRIMARY_STATE_INACTIVE
+    assert lifecycle_state(probe) == State.PRIMARY_STATE_UNCONFIGURED
+    assert change_state(probe, Transition.TRANSITION_CONFIGURE)
+    assert lifecycle_state(probe) == State.PRIMARY_STATE_INACTIVE
     probe.connect(node)
     probe.send(OBS)
     probe.idle(0.5)
     assert probe.actions == [], "an inactive node published"
 
-    assert transition(probe, Transition.TRANSITION_ACTIVATE)
+    assert change_state(probe, Transition.TRANSITION_ACTIVATE)
     served = probe.request(OBS)
     assert not np.array_equal(served, ZERO)
 
-    assert transition(probe, Transition.TRANSITION_DEACTIVATE)
+    assert change_state(probe, Transition.TRANSITION_DEACTIVATE)
     assert spin_until(probe.node, lambda: len(probe.actions) == 2, 5.0)
     np.testing.assert_array_equal(probe.actions[-1], ZERO)  # deactivate: the safe action, once
     probe.send(OBS)
@@ -55,11 +52,11 @@ def test_it_serves_only_while_active_and_sends_the_safe_action_on_the_way_out(ma
     assert len(probe.actions) == 2, "a deactivated node served"
     assert not call_enable(probe, True).success  # ~/enable cannot arm an inactive node
 
-    assert transition(probe, Transition.TRANSITION_ACTIVATE)
+    assert change_state(probe, Transition.TRANSITION_ACTIVATE)
     probe.request(OBS)
-    assert transition(probe, Transition.TRANSITION_DEACTIVATE)
-    assert transition(probe, Transition.TRANSITION_CLEANUP)
-    assert state(probe) == State.PRIMARY_STATE_UNCONFIGURED
+    assert change_state(probe, Transition.TRANSITION_DEACTIVATE)
+    assert change_state(probe, Transition.TRANSITION_CLEANUP)
+    assert lifecycle_state(probe) == State.PRIMARY_STATE_UNCONFIGURED
     assert "cannot" not in node.log()
 
 
@@ -215,9 +212,9 @@ def test_an_invalid_transition_and_a_parameter_of_an_unknown_type_are_refused_an
 
     node, probe = start(model_path=node_models["k1"])
     first = probe.request(OBS)
-    assert not transition(probe, Transition.TRANSITION_CONFIGURE)  # not valid in active
-    assert not transition(probe, 77)  # no such transition
-    assert state(probe) == State.PRIMARY_STATE_ACTIVE
+    assert not change_state(probe, Transition.TRANSITION_CONFIGURE)  # not valid in active
+    assert not change_state(probe, 77)  # no such transition
+    assert lifecycle_state(probe) == State.PRIMARY_STATE_ACTIVE
     bad = [ParameterMsg(name="model_path", value=ParameterValue(type=42))]
     for service, srv_type in (("set_parameters", SetParameters), ("load_model", SetParameters)):
         answer = _call(probe, srv_type, f"/policy_node/{service}", srv_type.Request(parameters=bad))
@@ -240,11 +237,11 @@ def test_nothing_received_while_inactive_is_acted_on_and_the_watchdog_counts_fro
                        env=node_env)
     probe = Probe()
     try:
-        assert transition(probe, Transition.TRANSITION_CONFIGURE)
+        assert change_state(probe, Transition.TRANSITION_CONFIGURE)
         probe.connect(node)
         probe.send(OBS)
         probe.idle(1.5)  # longer than the timeout, while inactive
-        assert transition(probe, Transition.TRANSITION_ACTIVATE)
+        assert change_state(probe, Transition.TRANSITION_ACTIVATE)
         probe.idle(0.4)
         assert probe.actions == [], "an observation received while inactive was acted on"
         assert "no valid observation" not in node.log()  # the watchdog starts afresh at activation
@@ -284,8 +281,8 @@ def test_the_shutdown_transition_ends_the_process(ros, node_env, node_models, tm
                        tmp_path / "node.log", env=node_env)
     probe = Probe()
     try:
-        assert transition(probe, Transition.TRANSITION_CONFIGURE)
-        assert transition(probe, Transition.TRANSITION_INACTIVE_SHUTDOWN)
+        assert change_state(probe, Transition.TRANSITION_CONFIGURE)
+        assert change_state(probe, Transition.TRANSITION_INACTIVE_SHUTDOWN)
         assert node.proc.wait(30) == 0, node.log()
         assert "Traceback" not in node.log()
     finally:
